@@ -1,0 +1,523 @@
+"""PoseBERT (Baradel et al., TPAMI 2022) in Flax NNX: config, presets and the model.
+
+A transformer over T per-frame pose vectors that regresses a clean, complete sequence of
+per-joint rotations (6D -> Gram-Schmidt -> rotation matrices), plus an optional camera-centric
+translation branch.
+
+Architecture (paper, section "PoseBERT"; module shapes mirror the official demo code so the
+official checkpoint can be imported later, see "Official layout" below)::
+
+    e_t   = mask_t ? Linear(input_dim, D)(input_t) : mask_token          (D,)
+    x^0_t = e_t + PE_t                     learned (1, max_len, D) or fixed sine
+    for l in 1..L:                         pre-LayerNorm transformer blocks
+        x = x + Dropout(Linear(MHA(LN(x), key_mask)))        masked frames masked as keys
+        x = x + Dropout(Linear(Dropout(GELU(Linear(LN(x))))))
+        repeat regressor_iters times:      "iterative pose regression"
+            y = y + Linear(Dropout(GELU(Linear([LN(x), y]))))  last Linear ~ 0 at init
+    y^0 = mean pose (init_from="mean") or the input's own 6D (init_from="input")
+
+`regressor_at_end=True` is the paper's ablation: the L blocks first, then the regressor's
+iterations on the last block's output only.
+
+Official layout (facts read from naver/posebert's posebert.py, shapes only)
+--------------------------------------------------------------------------
+* embedding Linear(144, 512) with bias; mask token (1, 1, 512) and PE (1, 1024, 512), both
+  standard-normal at init, PE added after the mask-token replacement;
+* to_qkv Linear(512, 3 * 8 * 64, bias=False); its output splits as [q | k | v], each laid out
+  (head, head_dim) -- our `reshape(B, T, 3, H, Dh)` reads the same layout;
+  to_out Linear(512, 512) + Dropout; scale 64**-0.5; masked keys get -finfo.max (so with every key
+  masked the softmax is uniform over all frames: finite, no NaN);
+* feed-forward Linear(512, 512) -> GELU (exact erf) -> Dropout -> Linear(512, 512) -> Dropout;
+* LayerNorm (PyTorch eps 1e-5) before attention, feed-forward, and inside the regressor
+  (applied to x only, the regressor's own norm); no final LayerNorm;
+* regressor: LN(D) on x, Linear(D + out, mlp_dim) -> GELU -> Dropout -> Linear(mlp_dim, out)
+  (hidden size = the transformer's mlp_dim, 512), last weight xavier-uniform with gain 0.01;
+  one module object shared by all layers;
+* mean pose a non-trainable buffer (zeros when not given).
+PyTorch Linear weights are (out, in); ours (`kernel`) are (in, out): transpose when importing.
+
+Parameter count of the `smpl` preset: 7,316,112 (the paper says ~7.3M), made of
+    embedding 144*512 + 512                                   =    74,240
+    mask token 512 + learned PE 1024*512                      =   524,800
+    4 blocks x (2 LN 2*1,024 + to_qkv 512*1,536 + to_out 262,656 + FF 2*262,656)
+                                                              = 6,305,792
+    shared regressor: LN 1,024 + Linear(512+144, 512) 336,384 + Linear(512, 144) 73,872
+                                                              =   411,280
+so the paper's figure counts the whole 1,024-long PE table (0.52M, of which a T=16 model only
+ever reads 16 rows) and one shared regressor; the mean pose is a constant, not a parameter.
+With share_regressor=False the regressor is counted 4 times (+1.23M).
+
+Deviations from the official code, on purpose (documented here so checkpoints still line up):
+* default y^0 when no mean pose is given is the identity rotation's 6D (1,0,0,1,0,0) per joint,
+  not zeros (a zero 6D vector is a degenerate rotation: Gram-Schmidt of (0, 0) is undefined);
+* the regressor's iterations concatenate the *running* estimate (HMR-style); the official loop
+  re-reads its initial value each iteration (identical for the default single iteration);
+* the regressor's last bias starts at zero (PyTorch's default bias init is U(+-1/sqrt(512))),
+  so that at init the output is exactly the starting pose.
+
+Pure functional use (what the train step does)::
+
+    graphdef, params = nnx.split(model)           # params: nnx.State of nnx.Param only
+    out = nnx.merge(graphdef, params)(x, m, dropout_key=k)   # inside jax.jit
+
+The model holds no RNG state: dropout masks come from `dropout_key` (None = deterministic).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+# Gram-Schmidt as defined by the contract (rotations.py is owned by helper "rotfk").
+from posebert_jax.rotations import sixd_to_rotmat
+
+__all__ = [
+    "PoseBERTConfig", "PRESETS", "RECOMMENDED_WINDOW", "preset", "PoseBERT", "count_params",
+    "camera_inverse", "camera_project", "fill_nearest_visible", "identity_sixd",
+    "sine_positional_encoding",
+]
+
+_FILE = "posebert_jax/model.py"
+_POS_ENCODINGS = ("learned", "sine")
+_INIT_FROM = ("mean", "input")
+_DTYPES = ("float32", "bfloat16", "float16")
+# PyTorch's nn.LayerNorm default, so imported official weights behave identically.
+_LN_EPS = 1e-5
+
+
+def identity_sixd(num_joints: int) -> np.ndarray:
+    """(num_joints * 6,) 6D of the identity rotation per joint, layout R[:, :2].reshape(6)."""
+    return np.tile(np.array([1.0, 0.0, 0.0, 1.0, 0.0, 0.0], np.float32), num_joints)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseBERTConfig:
+    """Hyper-parameters of one PoseBERT. Frozen and hashable (it is static model structure).
+
+    input_dim: per-frame input size (6*J for rotations, 3K+6 for keypoints, +2K with 2D).
+    num_joints: J, output joints; the model outputs J*6 (6D) and (J, 3, 3) rotations.
+        (Defaults 144 / 24 = SMPL, so PoseBERTConfig() is the `smpl` preset; the train code
+        replaces both with the data's sizes.)
+    dim, depth, num_heads, head_dim, mlp_dim: D, L, heads, per-head size, feed-forward hidden
+        (also the regressor's hidden size, as in the official code).
+    dropout: rate for every dropout site (attention output, feed-forward, regressor hidden).
+    max_len: rows of the learned PE table (sequence length T must be <= max_len).
+    pos_encoding: "learned" (paper) or "sine" (fixed sinusoids, the paper's ablation).
+    share_regressor: one regressor for all layers (paper) or one per layer.
+    regressor_iters: regressor applications after each layer (paper: 1).
+    regressor_at_end: ablation -- transformer first, then `regressor_iters` iterations at the end.
+    init_from: "mean" (paper: start from the mean pose) or "input" (start from the input's own
+        6D, inputs[..., :J*6], masked frames filled from the nearest visible frame; requires a
+        rotation input whose first J*6 entries are the same joints' 6D).
+    predict_translation: also regress (x2d, y2d, nearness) of the root, own regressor.
+    mean_pose: (J*6,) 6D starting pose; None -> identity rotation per joint.
+    mean_transl: (3,) starting (x2d, y2d, nearness); None -> zeros (image centre, z = 1).
+    dtype: compute dtype of the Linear/LayerNorm layers ("bfloat16" for mixed precision);
+        parameters, the pose estimate and the outputs stay float32.
+    """
+
+    input_dim: int = 24 * 6
+    num_joints: int = 24
+    dim: int = 512
+    depth: int = 4
+    num_heads: int = 8
+    head_dim: int = 64
+    mlp_dim: int = 512
+    dropout: float = 0.1
+    max_len: int = 1024
+    pos_encoding: str = "learned"
+    share_regressor: bool = True
+    regressor_iters: int = 1
+    regressor_at_end: bool = False
+    init_from: str = "mean"
+    predict_translation: bool = False
+    mean_pose: tuple[float, ...] | None = None
+    mean_transl: tuple[float, ...] | None = None
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        def bad(msg):
+            raise ValueError(f"{_FILE}: PoseBERTConfig: {msg}")
+
+        for name in ("input_dim", "num_joints", "dim", "depth", "num_heads", "head_dim",
+                     "mlp_dim", "max_len", "regressor_iters"):
+            v = getattr(self, name)
+            if not _is_int(v) or v < 1:
+                bad(f"{name} must be a positive integer, got {v!r}")
+        for name in ("share_regressor", "regressor_at_end", "predict_translation"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                bad(f"{name} must be a bool, got {getattr(self, name)!r}")
+        if not isinstance(self.dropout, (int, float)) or not 0.0 <= float(self.dropout) < 1.0:
+            bad(f"dropout must be in [0, 1), got {self.dropout!r}")
+        if self.pos_encoding not in _POS_ENCODINGS:
+            bad(f"pos_encoding must be one of {_POS_ENCODINGS}, got {self.pos_encoding!r}")
+        if self.pos_encoding == "sine" and self.dim % 2:
+            bad(f"pos_encoding='sine' needs an even dim, got {self.dim}")
+        if self.init_from not in _INIT_FROM:
+            bad(f"init_from must be one of {_INIT_FROM}, got {self.init_from!r}")
+        if self.init_from == "input" and self.input_dim < 6 * self.num_joints:
+            bad(f"init_from='input' starts from inputs[..., :6*num_joints] (a rotation input), "
+                f"but input_dim={self.input_dim} < 6*num_joints={6 * self.num_joints}")
+        if self.dtype not in _DTYPES:
+            bad(f"dtype must be one of {_DTYPES}, got {self.dtype!r}")
+        # JSON round trips give lists; store tuples of floats so the config stays hashable.
+        for name, size in (("mean_pose", 6 * self.num_joints), ("mean_transl", 3)):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            try:
+                arr = np.asarray(v, dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError):
+                bad(f"{name} must be a sequence of numbers, got {type(v).__name__}")
+            if arr.size != size:
+                bad(f"{name} must have {size} entries, got {arr.size}")
+            if not np.all(np.isfinite(arr)):
+                bad(f"{name} has non-finite entries")
+            object.__setattr__(self, name, tuple(float(a) for a in arr))
+
+    @property
+    def output_dim(self) -> int:
+        """J * 6: the regressed 6D vector per frame."""
+        return 6 * self.num_joints
+
+    @property
+    def num_regressors(self) -> int:
+        """Distinct regressor modules (per output branch)."""
+        return 1 if (self.share_regressor or self.regressor_at_end) else self.depth
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "PoseBERTConfig":
+        """Inverse of to_dict; unknown keys are an error (a typo must not pass silently)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"{_FILE}: PoseBERTConfig: unknown keys {unknown}")
+        return cls(**dict(d))
+
+
+# Sequence lengths the presets were designed for; T lives in the train/data config, not here.
+RECOMMENDED_WINDOW = {"smpl": 16, "mano": 76, "lafan": 16, "tiny": 8}
+
+PRESETS: dict[str, PoseBERTConfig] = {
+    # Body, the paper's setting: 24 SMPL joints x 6D in and out.
+    "smpl": PoseBERTConfig(input_dim=24 * 6, num_joints=24),  # == PoseBERTConfig()
+    # Hands: input 21 MANO keypoints, bone-length normalised and canonicalised, + the 6D of the
+    # canonicalising rotation (3K+6 = 69, paper "Input 3D representation"); output the 16 MANO
+    # joint rotations (root + 15) as 6D. The camera-centric variant adds the 2D keypoints:
+    # input_dim=69+42=111, predict_translation=True. The paper trains hands on T=76.
+    "mano": PoseBERTConfig(input_dim=21 * 3 + 6, num_joints=16),
+    # LAFAN1 BVH skeleton (22 joints), minutes of data: a smaller model that starts its
+    # regression from the (noisy) input -- the measured lever, see DESIGN.md "Measured".
+    "lafan": PoseBERTConfig(input_dim=22 * 6, num_joints=22, dim=256, depth=4, num_heads=4,
+                            head_dim=64, mlp_dim=512, dropout=0.1, init_from="input"),
+    # Tests: a few thousand parameters.
+    "tiny": PoseBERTConfig(input_dim=4 * 6, num_joints=4, dim=32, depth=2, num_heads=2,
+                           head_dim=16, mlp_dim=64, dropout=0.1, max_len=64),
+}
+
+
+def preset(name: str, **overrides) -> PoseBERTConfig:
+    """PRESETS[name] with `overrides` applied (dataclasses.replace, so validation re-runs)."""
+    if name not in PRESETS:
+        raise ValueError(f"{_FILE}: unknown model preset {name!r}; known: {sorted(PRESETS)}")
+    return dataclasses.replace(PRESETS[name], **overrides) if overrides else PRESETS[name]
+
+
+# ----------------------------------------------------------------------------------------------
+# Pure helpers
+# ----------------------------------------------------------------------------------------------
+
+def sine_positional_encoding(length: int, dim: int) -> np.ndarray:
+    """(length, dim) fixed sinusoids (Vaswani et al.): even channels sin, odd channels cos."""
+    pos = np.arange(length, dtype=np.float64)[:, None]
+    freq = np.exp(-math.log(10000.0) * np.arange(0, dim, 2, dtype=np.float64) / dim)[None]
+    pe = np.zeros((length, dim), np.float64)
+    pe[:, 0::2] = np.sin(pos * freq)
+    pe[:, 1::2] = np.cos(pos * freq)
+    return pe.astype(np.float32)
+
+
+def fill_nearest_visible(values, visible, fallback):
+    """Replace every non-visible frame by the nearest visible frame of the same sequence.
+
+    values (B, T, C); visible (B, T) bool; fallback (C,) used where no frame is visible.
+    Ties (a gap with a visible frame at equal distance on both sides) go to the earlier frame.
+    Vectorised O(T^2): argmin over frame distances with non-visible frames pushed beyond T.
+    Non-visible frames' contents never reach the result (a gather from visible frames only).
+    """
+    T = values.shape[1]
+    t = jnp.arange(T)
+    dist = jnp.abs(t[:, None] - t[None, :])                           # (T, T)
+    dist = jnp.where(visible[:, None, :], dist[None], T + 1)           # (B, T, T)
+    src = jnp.argmin(dist, axis=-1)                                    # first minimum = earlier
+    filled = jnp.take_along_axis(values, src[..., None], axis=1)       # (B, T, C)
+    any_vis = jnp.any(visible, axis=1)[:, None, None]
+    return jnp.where(any_vis, filled, jnp.asarray(fallback, values.dtype))
+
+
+def _image_half_size(image_size):
+    wh = jnp.broadcast_to(jnp.asarray(image_size, jnp.float32), (2,))
+    return wh / 2.0
+
+
+def camera_inverse(transl_params, *, focal: float = 1500.0, image_size):
+    """(x2d, y2d, nearness) (..., 3) -> camera-frame root position (x, y, z) (..., 3).
+
+    Fixed pinhole camera of the paper: focal length `focal` (pixels), principal point at the
+    image centre, camera at the origin looking down +z. x2d, y2d are normalised to [-1, 1] over
+    the image (x2d = (u - W/2) / (W/2), y2d = (v - H/2) / (H/2)); nearness = log(1/z).
+    image_size: W = H scalar or (W, H) in pixels.
+    """
+    p = jnp.asarray(transl_params)
+    half = _image_half_size(image_size)
+    z = jnp.exp(-p[..., 2])
+    x = p[..., 0] * half[0] * z / focal
+    y = p[..., 1] * half[1] * z / focal
+    return jnp.stack([x, y, z], axis=-1)
+
+
+def camera_project(xyz, *, focal: float = 1500.0, image_size):
+    """Inverse of camera_inverse: camera-frame (x, y, z>0) (..., 3) -> (x2d, y2d, nearness)."""
+    p = jnp.asarray(xyz)
+    half = _image_half_size(image_size)
+    z = p[..., 2]
+    return jnp.stack([focal * p[..., 0] / (z * half[0]), focal * p[..., 1] / (z * half[1]),
+                      -jnp.log(z)], axis=-1)
+
+
+class _Keys:
+    """Deterministic per-site dropout keys from one key (None -> no dropout anywhere).
+
+    Site numbers are fixed by trace order, so the same key gives the same masks every call.
+    """
+
+    def __init__(self, key):
+        self.key, self.n = key, 0
+
+    def __call__(self):
+        if self.key is None:
+            return None
+        self.n += 1
+        return jax.random.fold_in(self.key, self.n)
+
+
+def _dropout(layer: nnx.Dropout, x, key):
+    # Keys are passed at call time; the layers themselves hold no RNG state.
+    return layer(x, deterministic=key is None, rngs=key)
+
+
+# ----------------------------------------------------------------------------------------------
+# Modules
+# ----------------------------------------------------------------------------------------------
+
+def _linear(n_in, n_out, *, dtype, rngs, **kw):
+    return nnx.Linear(n_in, n_out, dtype=dtype, param_dtype=jnp.float32, rngs=rngs, **kw)
+
+
+def _norm(n, *, dtype, rngs):
+    return nnx.LayerNorm(n, epsilon=_LN_EPS, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+
+
+class Attention(nnx.Module):
+    """Multi-head self-attention; key_mask (B, T) bool: False keys get no attention."""
+
+    def __init__(self, dim, num_heads, head_dim, dropout, *, dtype, rngs):
+        self.num_heads, self.head_dim = num_heads, head_dim
+        inner = num_heads * head_dim
+        self.to_qkv = _linear(dim, 3 * inner, use_bias=False, dtype=dtype, rngs=rngs)
+        self.to_out = _linear(inner, dim, dtype=dtype, rngs=rngs)
+        self.drop = nnx.Dropout(dropout)
+
+    def __call__(self, x, key_mask, key):
+        B, T, _ = x.shape
+        qkv = self.to_qkv(x).reshape(B, T, 3, self.num_heads, self.head_dim)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]                  # (B, T, H, Dh)
+        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32)
+        logits = logits * (self.head_dim ** -0.5)
+        # Finite fill (not -inf): with every key masked the softmax is uniform, never NaN.
+        logits = jnp.where(key_mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
+        attn = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+        out = jnp.einsum("bhqk,bkhd->bqhd", attn, v).reshape(B, T, -1)
+        return _dropout(self.drop, self.to_out(out), key)
+
+
+class FeedForward(nnx.Module):
+    """Linear -> GELU -> Dropout -> Linear -> Dropout."""
+
+    def __init__(self, dim, hidden, dropout, *, dtype, rngs):
+        self.fc1 = _linear(dim, hidden, dtype=dtype, rngs=rngs)
+        self.fc2 = _linear(hidden, dim, dtype=dtype, rngs=rngs)
+        self.drop = nnx.Dropout(dropout)
+
+    def __call__(self, x, keys: _Keys):
+        h = _dropout(self.drop, jax.nn.gelu(self.fc1(x), approximate=False), keys())
+        return _dropout(self.drop, self.fc2(h), keys())
+
+
+class Block(nnx.Module):
+    """Pre-LayerNorm transformer block: x + Attn(LN(x)), then x + FF(LN(x))."""
+
+    def __init__(self, cfg: PoseBERTConfig, *, dtype, rngs):
+        self.attn_norm = _norm(cfg.dim, dtype=dtype, rngs=rngs)
+        self.attn = Attention(cfg.dim, cfg.num_heads, cfg.head_dim, cfg.dropout,
+                              dtype=dtype, rngs=rngs)
+        self.ff_norm = _norm(cfg.dim, dtype=dtype, rngs=rngs)
+        self.ff = FeedForward(cfg.dim, cfg.mlp_dim, cfg.dropout, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x, key_mask, keys: _Keys):
+        x = x + self.attn(self.attn_norm(x), key_mask, keys())
+        return x + self.ff(self.ff_norm(x), keys)
+
+
+class Regressor(nnx.Module):
+    """y <- y + MLP([LN(x), y]), `iters` times; the last Linear starts near zero."""
+
+    def __init__(self, dim, out_dim, hidden, dropout, *, dtype, rngs):
+        self.norm = _norm(dim, dtype=dtype, rngs=rngs)
+        self.fc1 = _linear(dim + out_dim, hidden, dtype=dtype, rngs=rngs)
+        # xavier-uniform with gain 0.01 (variance scale = gain**2), zero bias: delta ~ 0 at init.
+        self.fc2 = _linear(hidden, out_dim, dtype=dtype, rngs=rngs,
+                           kernel_init=jax.nn.initializers.variance_scaling(
+                               1e-4, "fan_avg", "uniform"))
+        self.drop = nnx.Dropout(dropout)
+
+    def __call__(self, x, y, iters: int, keys: _Keys):
+        h = self.norm(x)
+        for _ in range(iters):  # static, small (regressor_iters)
+            z = jnp.concatenate([h, y.astype(h.dtype)], axis=-1)
+            z = _dropout(self.drop, jax.nn.gelu(self.fc1(z), approximate=False), keys())
+            y = y + self.fc2(z).astype(y.dtype)
+        return y
+
+
+class PoseBERT(nnx.Module):
+    """PoseBERT; see the module docstring. State: nnx.Param only (no RNG, no buffers).
+
+    __call__(inputs (B, T, input_dim), mask (B, T) [1/True = visible], *, dropout_key=None) ->
+      dict(sixd (B, T, J*6) float32, rotmats (B, T, J, 3, 3) float32,
+           layers (n, B, T, J*6): the estimate after every regressor step (n = depth, or
+             regressor_iters with regressor_at_end), for optional deep supervision,
+           [transl_params (B, T, 3), layers_transl (n, B, T, 3)] when predict_translation).
+    Masked frames' inputs never reach the outputs (not even NaN/inf): they are replaced by the
+    mask token, masked as attention keys, and (init_from="input") refilled from neighbours.
+    Padding frames must be passed as mask 0 too.
+    """
+
+    def __init__(self, cfg: PoseBERTConfig, *, rngs: nnx.Rngs):
+        if not isinstance(cfg, PoseBERTConfig):
+            raise ValueError(f"{_FILE}: PoseBERT needs a PoseBERTConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        dtype = jnp.dtype(cfg.dtype)
+        self.embed = _linear(cfg.input_dim, cfg.dim, dtype=dtype, rngs=rngs)
+        # Standard-normal init for both, as the official code does.
+        self.mask_token = nnx.Param(jax.random.normal(rngs.params(), (cfg.dim,), jnp.float32))
+        if cfg.pos_encoding == "learned":
+            self.pos_embedding = nnx.Param(
+                jax.random.normal(rngs.params(), (1, cfg.max_len, cfg.dim), jnp.float32))
+        self.blocks = nnx.List([Block(cfg, dtype=dtype, rngs=rngs) for _ in range(cfg.depth)])
+
+        def regressors(out_dim):
+            return nnx.List([Regressor(cfg.dim, out_dim, cfg.mlp_dim, cfg.dropout,
+                                       dtype=dtype, rngs=rngs)
+                             for _ in range(cfg.num_regressors)])
+
+        self.regressors = regressors(cfg.output_dim)
+        if cfg.predict_translation:
+            self.transl_regressors = regressors(3)
+
+    # -- helpers --------------------------------------------------------------------------------
+    def _check(self, inputs, mask):
+        cfg = self.cfg
+        if inputs.ndim != 3 or inputs.shape[-1] != cfg.input_dim:
+            raise ValueError(f"{_FILE}: PoseBERT inputs must be (B, T, {cfg.input_dim}), "
+                             f"got {tuple(inputs.shape)}")
+        if tuple(mask.shape) != tuple(inputs.shape[:2]):
+            raise ValueError(f"{_FILE}: PoseBERT mask must be (B, T) = {tuple(inputs.shape[:2])},"
+                             f" got {tuple(mask.shape)}")
+        if cfg.pos_encoding == "learned" and inputs.shape[1] > cfg.max_len:
+            raise ValueError(f"{_FILE}: sequence length {inputs.shape[1]} exceeds "
+                             f"max_len={cfg.max_len} of the learned positional encoding")
+
+    def _initial_pose(self, inputs, visible):
+        cfg = self.cfg
+        mean = (np.asarray(cfg.mean_pose, np.float32) if cfg.mean_pose is not None
+                else identity_sixd(cfg.num_joints))
+        B, T, _ = inputs.shape
+        if cfg.init_from == "mean":
+            return jnp.broadcast_to(jnp.asarray(mean), (B, T, cfg.output_dim))
+        return fill_nearest_visible(inputs[..., :cfg.output_dim].astype(jnp.float32),
+                                    visible, mean)
+
+    # -- forward --------------------------------------------------------------------------------
+    def __call__(self, inputs, mask, *, dropout_key=None):
+        cfg = self.cfg
+        inputs = jnp.asarray(inputs, jnp.float32)
+        mask = jnp.asarray(mask)
+        self._check(inputs, mask)
+        B, T, _ = inputs.shape
+        visible = mask > 0.5 if mask.dtype != jnp.bool_ else mask
+        # Zero masked frames before anything touches them: no NaN/inf can leak into the
+        # forward pass or into gradients (0 * nan through the embedding's backward).
+        inputs = jnp.where(visible[..., None], inputs, 0.0)
+        keys = _Keys(dropout_key)
+
+        x = self.embed(inputs)
+        x = jnp.where(visible[..., None], x, self.mask_token[...].astype(x.dtype))
+        if cfg.pos_encoding == "learned":
+            pe = self.pos_embedding[:, :T]
+        else:
+            pe = jnp.asarray(sine_positional_encoding(T, cfg.dim))[None]
+        x = x + pe.astype(x.dtype)
+
+        y = self._initial_pose(inputs, visible)
+        with_t = cfg.predict_translation
+        if with_t:
+            t0 = np.zeros(3, np.float32) if cfg.mean_transl is None else np.asarray(
+                cfg.mean_transl, np.float32)
+            yt = jnp.broadcast_to(jnp.asarray(t0), (B, T, 3))
+        layers, layers_t = [], []
+        for l, block in enumerate(self.blocks):
+            x = block(x, visible, keys)
+            if cfg.regressor_at_end:
+                continue
+            r = 0 if cfg.share_regressor else l
+            y = self.regressors[r](x, y, cfg.regressor_iters, keys)
+            layers.append(y)
+            if with_t:
+                yt = self.transl_regressors[r](x, yt, cfg.regressor_iters, keys)
+                layers_t.append(yt)
+        if cfg.regressor_at_end:
+            for _ in range(cfg.regressor_iters):
+                y = self.regressors[0](x, y, 1, keys)
+                layers.append(y)
+                if with_t:
+                    yt = self.transl_regressors[0](x, yt, 1, keys)
+                    layers_t.append(yt)
+
+        out = {
+            "sixd": y,
+            "rotmats": sixd_to_rotmat(y.reshape(B, T, cfg.num_joints, 6)),
+            "layers": jnp.stack(layers),
+        }
+        if with_t:
+            out["transl_params"] = yt
+            out["layers_transl"] = jnp.stack(layers_t)
+        return out
+
+
+def count_params(model: nnx.Module) -> int:
+    """Number of trainable scalars (nnx.Param leaves); works on nnx.eval_shape'd models too."""
+    leaves = jax.tree.leaves(nnx.state(model, nnx.Param))
+    return int(sum(math.prod(leaf.shape) for leaf in leaves))
