@@ -1,0 +1,145 @@
+"""`posebert-jax`: one entry point, one sub-command per job.
+
+    posebert-jax demo [--out DIR]                        prepare LAFAN1, train, evaluate, report
+    posebert-jax train --config PRESET|FILE --workdir DIR [--set key=value ...]
+    posebert-jax info --config PRESET|FILE [--set key=value ...]
+    posebert-jax prepare {lafan,bvh,asf,amass,...} ...   build a window store from MoCap
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="lafan",
+                   help="a preset (tiny, smpl, mano, lafan), a .py file with get_config(), or a "
+                        "saved config.json (default: %(default)s)")
+    p.add_argument("--set", dest="overrides", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="override config values, e.g. --set optim.lr=3e-4 model.depth=2 "
+                        "train.steps=200 (an unknown key is an error)")
+
+
+def _resolved_config(args):
+    from posebert_jax.config import apply_overrides, load_config
+    return apply_overrides(load_config(args.config), args.overrides)
+
+
+def cmd_train(args) -> int:
+    from posebert_jax.train import train_and_evaluate
+    cfg = _resolved_config(args)
+    res = train_and_evaluate(cfg, args.workdir, progress=not args.no_progress)
+    print(f"trained {res['steps']} steps in {res['seconds']:.0f}s "
+          f"({res['ms_per_step']:.1f} ms/step); best val loss {res['best_val_loss']} at step "
+          f"{res['best_step']}; work dir: {args.workdir}")
+    return 0
+
+
+def param_table(model_cfg) -> tuple[int, dict[str, int]]:
+    """(total, {top-level module: count}) of a model config, without allocating weights."""
+    import math
+
+    import jax
+    from flax import nnx
+
+    from posebert_jax.model import PoseBERT
+    abstract = nnx.eval_shape(lambda: PoseBERT(model_cfg, rngs=nnx.Rngs(0)))
+    groups: dict[str, int] = {}
+    for path, leaf in jax.tree_util.tree_leaves_with_path(nnx.state(abstract, nnx.Param)):
+        name = str(getattr(path[0], "key", path[0]))
+        groups[name] = groups.get(name, 0) + math.prod(leaf.shape)
+    return sum(groups.values()), groups
+
+
+def cmd_info(args) -> int:
+    import json
+
+    from posebert_jax.config import to_dict
+    cfg = _resolved_config(args)
+    m = cfg.model
+    print(f"config {cfg.name}: PoseBERT D={m.dim} L={m.depth} heads={m.num_heads}x{m.head_dim} "
+          f"mlp={m.mlp_dim} input_dim={m.input_dim} joints={m.num_joints} T={cfg.data.window} "
+          f"init_from={m.init_from}")
+    total, groups = param_table(m)
+    for name, n in groups.items():
+        print(f"  {name:<22s}{n:>12,}")
+    print(f"parameters: {total:,} ({total / 1e6:.2f}M)")
+    if args.json:
+        print(json.dumps(to_dict(cfg), indent=2))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from posebert_jax.demo import run_demo
+    report = run_demo(out=args.out, data_dir=args.data_dir, cache_dir=args.cache_dir,
+                      minutes=args.minutes, overrides=args.overrides, progress=not args.no_progress)
+    print(f"\nreport: {report}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="posebert-jax",
+        description="PoseBERT in JAX/Flax: train a transformer that denoises and completes 3D "
+                    "pose sequences from motion capture, and evaluate it.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("demo", help="prepare the real LAFAN1 clips, train, evaluate, write a report",
+                       description="The main job: fetch and prepare LAFAN1 (if needed), train the "
+                                   "`lafan` preset for a few minutes on the train split, evaluate "
+                                   "denoising / filling on the held-out test split and the "
+                                   "cross-clip set, and write report.json + plots.")
+    p.add_argument("--out", default="posebert_demo", help="output folder (default: %(default)s)")
+    p.add_argument("--data-dir", default=None, help="where the prepared store lives / goes "
+                                                     "(default: <cache>/data/lafan)")
+    p.add_argument("--cache-dir", default=None, help="download cache (default: "
+                                                      "$POSEBERT_JAX_CACHE or ~/.cache/posebert-jax)")
+    p.add_argument("--minutes", type=float, default=None,
+                   help="training time budget per model in minutes (default: the preset's)")
+    p.add_argument("--set", dest="overrides", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="config overrides applied to the lafan preset")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("train", help="train from a preset or config file",
+                       description="Train PoseBERT; resumes from the latest checkpoint in --workdir.")
+    _add_config_args(p)
+    p.add_argument("--workdir", required=True, help="run folder: config.json, metrics.jsonl, "
+                                                     "checkpoints/, best/")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("info", help="print a config's model and parameter count")
+    _add_config_args(p)
+    p.add_argument("--json", action="store_true", help="also print the resolved config")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("prepare", help="build a window store from MoCap (LAFAN1, BVH, ASF/AMC, AMASS)")
+    from posebert_jax.prepare import add_prepare_subcommands
+    add_prepare_subcommands(p.add_subparsers(dest="source", metavar="SOURCE", required=True))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    if not args.verbose:  # Orbax logs every save/restore through absl at INFO
+        logging.getLogger("absl").setLevel(logging.WARNING)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    from posebert_jax.checkpoint import CheckpointError
+    from posebert_jax.config import ConfigError
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, CheckpointError, FileNotFoundError, ValueError) as e:
+        print(f"posebert-jax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

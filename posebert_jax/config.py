@@ -1,0 +1,241 @@
+"""One run's configuration: frozen dataclasses in sections, presets, `--set key=value` overrides.
+
+    cfg = load_config("lafan")                                  # a preset name ...
+    cfg = load_config("my_exp.py")                              # ... a file with get_config()
+    cfg = load_config("runs/x/config.json")                     # ... or a saved resolved config
+    cfg = apply_overrides(cfg, ["optim.lr=3e-4", "model.depth=2"])
+
+Sections: model (PoseBERTConfig), data, mask, augment, optim, train, ckpt. An unknown section or
+key is a `ConfigError` that lists the valid ones; values are parsed as Python literals and checked
+against the field's type.
+"""
+from __future__ import annotations
+
+import ast
+import dataclasses
+import importlib
+import importlib.util
+import json
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+from posebert_jax.augment import AugmentConfig
+from posebert_jax.data import DataConfig
+from posebert_jax.masking import MaskConfig
+from posebert_jax.model import PoseBERTConfig
+
+
+class ConfigError(ValueError):
+    """A configuration, override or config file that cannot be used."""
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    lr: float = 1e-3                # Adam learning rate (the paper's)
+    b1: float = 0.9
+    b2: float = 0.999
+    weight_decay: float = 0.0       # > 0 switches Adam to AdamW
+    schedule: str = "constant"      # "constant" | "cosine" (decays to lr * final_lr_ratio)
+    warmup_steps: int = 0
+    final_lr_ratio: float = 0.05
+    clip_norm: float | None = None  # global-norm gradient clipping; None = off
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 2000
+    batch_size: int = 32
+    seed: int = 0                   # drives init, dropout and the data order
+    masked_weight: float = 1.0      # loss weight of masked frames (visible frames weigh 1)
+    translation_weight: float = 1.0
+    log_every: int = 50
+    eval_every: int = 250           # validation every N steps (0 = never)
+    eval_split: str = "val"
+    early_stop_patience: int = 0    # stop after this many evals without improvement (0 = never)
+    time_limit_s: float = 0.0       # stop after this many seconds of training (0 = no limit)
+    num_workers: int = 0            # grain worker processes for the data pipeline
+
+
+@dataclasses.dataclass(frozen=True)
+class CkptConfig:
+    every: int = 1000               # save every N steps (and always at the end)
+    keep: int = 3                   # keep the last k
+    keep_best: bool = True          # also keep the best by validation loss in best/
+    resume: bool = True             # continue from the latest checkpoint in the work dir
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    model: PoseBERTConfig = dataclasses.field(default_factory=PoseBERTConfig)  # smpl sizes
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    mask: MaskConfig = dataclasses.field(default_factory=MaskConfig)
+    augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    ckpt: CkptConfig = dataclasses.field(default_factory=CkptConfig)
+    name: str = "custom"
+
+
+PRESETS = ("tiny", "smpl", "mano", "lafan")
+
+
+# ----------------------------------------------------------------------- dict <-> dataclass
+def to_dict(cfg) -> dict:
+    """JSON-ready nested dict (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=list))
+
+
+def _hints(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Checks and converts one value to the annotated type `tp` (or raises ConfigError)."""
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, where)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(f"{where}: {value!r} does not fit {tp}")
+    if origin is typing.Literal:
+        if value not in typing.get_args(tp):
+            raise ConfigError(f"{where}: {value!r} is not one of {typing.get_args(tp)}")
+        return value
+    if origin in (tuple, list):
+        if not isinstance(value, (tuple, list)):
+            raise ConfigError(f"{where}: expected a sequence, got {value!r}")
+        args = typing.get_args(tp)
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(args) != len(value):
+                raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+            return tuple(_coerce(v, a, where) for v, a in zip(value, args))
+        inner = args[0] if args else Any
+        seq = [_coerce(v, inner, where) for v in value]
+        return tuple(seq) if origin is tuple else seq
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping for {tp.__name__}, got {value!r}")
+        return from_dict(tp, value, where)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer())):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return int(value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def from_dict(cls, d: dict, where: str = "config"):
+    """Builds dataclass `cls` from a nested dict; unknown keys are an error."""
+    hints = _hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; valid keys: {sorted(names)}")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in d.items()}
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: {e}") from e
+
+
+# ------------------------------------------------------------------------------- overrides
+def _parse_value(text: str) -> Any:
+    low = text.strip().lower()
+    if low in ("true", "false"):
+        return low == "true"
+    if low in ("none", "null"):
+        return None
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text  # a bare word is a string
+
+
+def set_value(cfg, dotted: str, value: Any, where: str = "config"):
+    """Returns a copy of the dataclass tree `cfg` with `dotted` (e.g. "optim.lr") set."""
+    head, _, rest = dotted.partition(".")
+    names = [f.name for f in dataclasses.fields(cfg)]
+    if head not in names:
+        raise ConfigError(f"unknown config key {where}.{head!s}; valid keys here: {names}")
+    current = getattr(cfg, head)
+    if rest:
+        if not dataclasses.is_dataclass(current):
+            raise ConfigError(f"{where}.{head} is a value, not a section: cannot set {dotted!r}")
+        new = set_value(current, rest, value, f"{where}.{head}")
+    else:
+        if dataclasses.is_dataclass(current):
+            raise ConfigError(f"{where}.{head} is a section; set one of its keys, e.g. {head}.<key>=...")
+        new = _coerce(value, _hints(type(cfg))[head], f"{where}.{head}")
+    try:
+        return dataclasses.replace(cfg, **{head: new})
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}.{head}={value!r}: {e}") from e
+
+
+def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Config:
+    """Applies "section.key=value" strings in order (later ones win)."""
+    for item in overrides or ():
+        key, eq, text = item.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(f"override {item!r} is not of the form section.key=value")
+        path = key.strip()
+        if path.startswith("config."):  # accept the ml_collections --config.x=y spelling too
+            path = path[len("config."):]
+        cfg = set_value(cfg, path, _parse_value(text.strip()))
+    return cfg
+
+
+# ---------------------------------------------------------------------------------- loading
+def load_config(spec: str) -> Config:
+    """A preset name, a Python file defining get_config(), or a saved config .json."""
+    if spec in PRESETS:
+        return importlib.import_module(f"posebert_jax.configs.{spec}").get_config()
+    path = Path(spec)
+    if not path.exists():
+        raise ConfigError(f"config {spec!r} is neither a preset {PRESETS} nor an existing file")
+    if path.suffix == ".json":
+        try:
+            d = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{path}: not valid JSON ({e})") from e
+        return from_dict(Config, d, where=str(path))
+    if path.suffix == ".py":
+        spec_ = importlib.util.spec_from_file_location(f"_posebert_cfg_{path.stem}", path)
+        mod = importlib.util.module_from_spec(spec_)
+        spec_.loader.exec_module(mod)
+        if not hasattr(mod, "get_config"):
+            raise ConfigError(f"{path}: defines no get_config()")
+        cfg = mod.get_config()
+        if not isinstance(cfg, Config):
+            raise ConfigError(f"{path}: get_config() returned {type(cfg).__name__}, not Config")
+        return cfg
+    raise ConfigError(f"{path}: a config file must be .py (with get_config()) or .json")
+
+
+def save_config(cfg: Config, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(to_dict(cfg), indent=2) + "\n")

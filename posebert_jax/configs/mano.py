@@ -1,0 +1,25 @@
+"""Hands: 21 MANO keypoints in (bone-normalised, canonical frame, 3K+6), 16 MANO rotations out,
+T=76, noise on joints and 25% random poses, as in the paper's hand model.
+
+    posebert-jax train --config mano --workdir runs/mano --set data.store=PATH_TO_HAND_STORE
+"""
+from posebert_jax.augment import AugmentConfig
+from posebert_jax.config import CkptConfig, Config, OptimConfig, TrainConfig
+from posebert_jax.data import DataConfig
+from posebert_jax.masking import MaskConfig
+from posebert_jax.model import preset
+from posebert_jax.prepare import default_data_dir
+
+
+def get_config() -> Config:
+    return Config(
+        name="mano",
+        model=preset("mano"),
+        data=DataConfig(store=str(default_data_dir("mano")), window=76, representation="keypoints3d"),
+        mask=MaskConfig(noise=False, keypoint_noise=True, keypoint_noise_std=1e-2,
+                        random_pose=True, random_pose_fraction=0.25),
+        augment=AugmentConfig(mirror=False),
+        optim=OptimConfig(lr=1e-3),
+        train=TrainConfig(steps=100_000, batch_size=32, eval_every=5000, log_every=100),
+        ckpt=CkptConfig(every=5000, keep=3),
+    )

@@ -1,0 +1,307 @@
+"""Training PoseBERT: the loss, one pure jitted train step, evaluation, and the loop around them.
+
+    from posebert_jax.config import load_config
+    from posebert_jax.train import train_and_evaluate
+    result = train_and_evaluate(load_config("tiny"), "runs/tiny")
+
+The step is a pure function `(params, opt_state, batch, key) -> (params, opt_state, metrics)`
+(`Trainer.train_step`); the model's graph is split from its parameters once (`nnx.split`) and
+merged inside the jitted function, so params and optimizer state are plain pytrees that Orbax
+saves and that later export / sweep code can vmap or shard. The dropout key of step s is
+`fold_in(key(seed), s)`, so a resumed run draws exactly the keys it would have drawn.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from functools import partial
+from pathlib import Path
+from typing import Any, Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+from tqdm.auto import tqdm
+
+from posebert_jax import data as data_lib
+from posebert_jax.checkpoint import CheckpointError, RunCheckpointer
+from posebert_jax.config import Config, save_config, to_dict
+from posebert_jax.model import PoseBERT, PoseBERTConfig
+from posebert_jax.store import MotionStore
+
+log = logging.getLogger(__name__)
+
+
+# ------------------------------------------------------------------------------------ loss
+def pose_loss(out: dict, batch: dict, *, masked_weight: float = 1.0,
+              translation_weight: float = 1.0) -> tuple[jax.Array, dict]:
+    """Paper loss: sum over frames of ||R - R_gt||^2 (+ ||gamma - gamma_gt||^2), mean over batch.
+
+    Frames of padding (valid = 0) weigh nothing; masked frames weigh `masked_weight`.
+    """
+    valid = batch["valid"]
+    w = valid * (1.0 + (masked_weight - 1.0) * (1.0 - batch["mask"]))            # (B, T)
+    sq = jnp.sum((out["rotmats"] - batch["target_rotmats"]) ** 2, axis=(-3, -2, -1))  # (B, T)
+    pose = jnp.mean(jnp.sum(w * sq, axis=-1))
+    metrics = {"loss_pose": pose}
+    total = pose
+    if "transl_params" in out and "target_transl" in batch:
+        tsq = jnp.sum((out["transl_params"] - batch["target_transl"]) ** 2, axis=-1)
+        transl = jnp.mean(jnp.sum(w * tsq, axis=-1))
+        metrics["loss_transl"] = transl
+        total = total + translation_weight * transl
+    metrics["loss"] = total
+    return total, metrics
+
+
+def make_optimizer(cfg: Config) -> optax.GradientTransformation:
+    o = cfg.optim
+    if o.schedule == "cosine":
+        lr = optax.warmup_cosine_decay_schedule(
+            init_value=0.0 if o.warmup_steps else o.lr, peak_value=o.lr,
+            warmup_steps=o.warmup_steps, decay_steps=max(cfg.train.steps, o.warmup_steps + 1),
+            end_value=o.lr * o.final_lr_ratio)
+    elif o.schedule == "constant":
+        lr = (optax.linear_schedule(0.0, o.lr, o.warmup_steps) if o.warmup_steps else o.lr)
+        if o.warmup_steps:
+            lr = optax.join_schedules([lr, optax.constant_schedule(o.lr)], [o.warmup_steps])
+    else:
+        raise ValueError(f"optim.schedule must be 'constant' or 'cosine', got {o.schedule!r}")
+    adam = (optax.adamw(lr, b1=o.b1, b2=o.b2, weight_decay=o.weight_decay) if o.weight_decay
+            else optax.adam(lr, b1=o.b1, b2=o.b2))
+    return optax.chain(optax.clip_by_global_norm(o.clip_norm), adam) if o.clip_norm else adam
+
+
+# ------------------------------------------------------------------------------ model setup
+def mean_pose_from_store(store: MotionStore, split) -> tuple[float, ...]:
+    """Mean 6D pose over a split's frames, re-orthonormalised (the regression's start)."""
+    from posebert_jax.rotations import rotmat_to_sixd, sixd_to_rotmat
+    idx = store.split_sequences(split) if isinstance(split, str) else [
+        i for s in split for i in store.split_sequences(s)]
+    if not idx:
+        raise ValueError(f"{store.path}: split {split!r} has no sequences")
+    sums = sum(np.asarray(store.rotations[store.sequence_slice(i)], np.float64).sum(0) for i in idx)
+    count = sum(store.sequences[i].length for i in idx)
+    mean = np.asarray(rotmat_to_sixd(sixd_to_rotmat(jnp.asarray(sums / count, jnp.float32))))
+    return tuple(float(v) for v in mean.reshape(-1))
+
+
+def resolve_model_config(cfg: Config, store: MotionStore) -> PoseBERTConfig:
+    """Fills the data-dependent model fields: input/output sizes and the mean pose."""
+    J = store.skeleton.num_joints
+    input_dim = data_lib.input_dim(cfg.data, num_joints=J)
+    m = dataclasses.replace(cfg.model, input_dim=input_dim, num_joints=J)
+    if m.mean_pose is None:  # the start (init_from="mean") or the no-visible-frame fallback
+        m = dataclasses.replace(m, mean_pose=mean_pose_from_store(store, cfg.data.train_split))
+    return m
+
+
+# ---------------------------------------------------------------------------------- trainer
+@dataclasses.dataclass
+class TrainState:
+    params: Any
+    opt_state: Any
+    step: int
+
+
+class Trainer:
+    """Owns the model graph, the optimizer and the jitted pure train / eval steps."""
+
+    def __init__(self, cfg: Config, model_cfg: PoseBERTConfig):
+        self.cfg = cfg
+        self.model_cfg = model_cfg
+        model = PoseBERT(model_cfg, rngs=nnx.Rngs(cfg.train.seed))
+        self.graphdef, params, self.rest = nnx.split(model, nnx.Param, ...)
+        self.tx = make_optimizer(cfg)
+        self.init_params = params
+        self.base_key = jax.random.key(cfg.train.seed)
+        kw = dict(masked_weight=cfg.train.masked_weight, translation_weight=cfg.train.translation_weight)
+        self._loss = partial(pose_loss, **kw)
+        self.train_step = jax.jit(self._train_step, donate_argnums=(0, 1))
+        self.eval_step = jax.jit(self._eval_step)
+        self.predict = jax.jit(self._predict)
+
+    def init_state(self) -> TrainState:
+        params = jax.tree.map(jnp.copy, self.init_params)
+        return TrainState(params, self.tx.init(params), 0)
+
+    def model(self, params) -> PoseBERT:
+        return nnx.merge(self.graphdef, params, self.rest)
+
+    def _train_step(self, params, opt_state, batch, step):
+        key = jax.random.fold_in(self.base_key, step)
+
+        def loss_fn(p):
+            out = nnx.merge(self.graphdef, p, self.rest)(batch["inputs"], batch["mask"] * batch["valid"],
+                                                          dropout_key=key)
+            return self._loss(out, batch)
+
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt_state = self.tx.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        metrics["grad_norm"] = optax.global_norm(grads)
+        return params, opt_state, metrics
+
+    def _eval_step(self, params, batch):
+        out = nnx.merge(self.graphdef, params, self.rest)(batch["inputs"], batch["mask"] * batch["valid"])
+        return self._loss(out, batch)[1]
+
+    def _predict(self, params, inputs, mask):
+        out = nnx.merge(self.graphdef, params, self.rest)(inputs, mask)
+        return {k: v for k, v in out.items() if not k.startswith("layers")}
+
+    def evaluate(self, params, batches: list[dict]) -> dict:
+        ms = [self.eval_step(params, b) for b in batches]
+        return {k: float(np.mean([jax.device_get(m[k]) for m in ms])) for k in ms[0]}
+
+    def checkpoint_tree(self, state: TrainState) -> dict:
+        return {"params": state.params, "opt_state": state.opt_state, "step": jnp.asarray(state.step)}
+
+
+# ------------------------------------------------------------------------------------ loop
+def _to_device(batch: dict) -> dict:
+    return {k: jnp.asarray(v) for k, v in batch.items()}
+
+
+class MetricsLog:
+    """Appends JSON lines to workdir/metrics.jsonl (and TensorBoard when tensorboardX exists)."""
+
+    def __init__(self, workdir: Path):
+        self.path = workdir / "metrics.jsonl"
+        self._tb = None
+        try:  # optional
+            from tensorboardX import SummaryWriter
+            self._tb = SummaryWriter(str(workdir / "tb"))
+        except Exception:
+            pass
+
+    def write(self, step: int, kind: str, metrics: dict):
+        with self.path.open("a") as f:
+            f.write(json.dumps({"step": step, "kind": kind, **metrics}) + "\n")
+        if self._tb is not None:
+            for k, v in metrics.items():
+                self._tb.add_scalar(f"{kind}/{k}", v, step)
+
+    def close(self):
+        if self._tb is not None:
+            self._tb.close()
+
+
+def read_metrics(workdir: str | Path) -> list[dict]:
+    path = Path(workdir) / "metrics.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
+def make_val_batches(cfg: Config, store: MotionStore, num_batches: int = 8) -> list[dict]:
+    """A fixed set of perturbed validation batches (same seed every time: comparable losses)."""
+    split = cfg.train.eval_split
+    if not store.split_sequences(split):
+        return []
+    ds = data_lib.make_train_dataset(
+        store, split, window=cfg.data.window, batch_size=cfg.train.batch_size, seed=12345,
+        data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=data_lib.no_augmentation(cfg.augment))
+    it = iter(ds)
+    return [_to_device(next(it)) for _ in range(num_batches)]
+
+
+def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore | None = None,
+                       progress: bool = True) -> dict:
+    """Trains `cfg` in `workdir` (resuming from its latest checkpoint when there is one).
+
+    Returns {"trainer", "params" (best by validation when kept, else last), "last_params",
+    "model_config", "steps", "best_step", "best_val_loss", "history", "seconds", "ms_per_step"}.
+    """
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    store = store or MotionStore.open(cfg.data.store)
+    model_cfg = resolve_model_config(cfg, store)
+    cfg = dataclasses.replace(cfg, model=model_cfg)
+    cfg_dict = to_dict(cfg)
+    trainer = Trainer(cfg, model_cfg)
+    ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best)
+
+    ds = data_lib.make_train_dataset(
+        store, cfg.data.train_split, window=cfg.data.window, batch_size=cfg.train.batch_size,
+        seed=cfg.train.seed, data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=cfg.augment,
+        num_workers=cfg.train.num_workers)
+    data_iter = iter(ds)
+    state = trainer.init_state()
+
+    if cfg.ckpt.resume and ckpt.latest_step() is not None:
+        step, tree, data_state, _ = ckpt.restore(trainer.checkpoint_tree(state), config=cfg_dict)
+        state = TrainState(tree["params"], tree["opt_state"], step)
+        if data_state:
+            data_iter.set_state(data_state)
+        log.info("resumed %s at step %d", workdir, step)
+    save_config(cfg, workdir / "config.json")
+
+    val_batches = make_val_batches(cfg, store) if cfg.train.eval_every else []
+    mlog = MetricsLog(workdir)
+    total = cfg.train.steps
+    bar = tqdm(total=total, initial=state.step, disable=not progress, desc="train",
+               dynamic_ncols=True, leave=True)
+    pending: list[dict] = []
+    evals_since_best, t0, t_last, s_last = 0, time.perf_counter(), time.perf_counter(), state.step
+    start_step = state.step
+    stopped = None
+    params, opt_state = state.params, state.opt_state
+    try:
+        step = state.step
+        while step < total:
+            batch = _to_device(next(data_iter))
+            params, opt_state, m = trainer.train_step(params, opt_state, batch, jnp.asarray(step))
+            pending.append(m)
+            step += 1
+            last = step == total
+            if step % cfg.train.log_every == 0 or last:
+                host = jax.device_get(pending)  # the only host sync of the loop
+                pending = []
+                avg = {k: float(np.mean([h[k] for h in host])) for k in host[0]}
+                now = time.perf_counter()
+                avg["steps_per_s"] = (step - s_last) / max(now - t_last, 1e-9)
+                t_last, s_last = now, step
+                if not math.isfinite(avg["loss"]):
+                    raise FloatingPointError(f"loss became {avg['loss']} at step {step}; "
+                                             "lower optim.lr or set optim.clip_norm")
+                mlog.write(step, "train", avg)
+                bar.set_postfix(loss=f"{avg['loss']:.4g}", it_s=f"{avg['steps_per_s']:.1f}")
+                if cfg.train.time_limit_s and now - t0 > cfg.train.time_limit_s:
+                    stopped = f"time limit {cfg.train.time_limit_s:.0f}s"
+            bar.update(1)
+            state = TrainState(params, opt_state, step)
+            if val_batches and (step % cfg.train.eval_every == 0 or last or stopped):
+                vm = trainer.evaluate(params, val_batches)
+                mlog.write(step, "val", vm)
+                if ckpt.save_if_best(step, trainer.checkpoint_tree(state), val_loss=vm["loss"],
+                                     data_state=data_iter.get_state(), config=cfg_dict):
+                    evals_since_best = 0
+                else:
+                    evals_since_best += 1
+                bar.write(f"step {step}: val loss {vm['loss']:.4g} (best {ckpt.best_val_loss:.4g})")
+                if cfg.train.early_stop_patience and evals_since_best >= cfg.train.early_stop_patience:
+                    stopped = f"no validation improvement in {evals_since_best} evaluations"
+            if step % cfg.ckpt.every == 0 or last or stopped:
+                ckpt.save(step, trainer.checkpoint_tree(state), data_state=data_iter.get_state(),
+                          config=cfg_dict)
+            if stopped:
+                log.info("stopping at step %d: %s", step, stopped)
+                break
+    finally:
+        bar.close()
+        mlog.close()
+    seconds = time.perf_counter() - t0
+    best_params = params
+    if ckpt.best_step() is not None:
+        _, tree, _, _ = ckpt.restore(trainer.checkpoint_tree(state), best=True)
+        best_params = tree["params"]
+    result = dict(trainer=trainer, params=best_params, last_params=params, model_config=model_cfg,
+                  config=cfg, steps=state.step, best_step=ckpt.best_step(),
+                  best_val_loss=ckpt.best_val_loss, history=read_metrics(workdir), seconds=seconds,
+                  ms_per_step=1000 * seconds / max(state.step - start_step, 1), stopped=stopped)
+    ckpt.close()
+    return result

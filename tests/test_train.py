@@ -1,0 +1,112 @@
+"""Training: the loss, optimisation on a fixed batch, exact resume, checkpoint errors."""
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from motion_fixtures import write_tiny_store
+
+from posebert_jax.checkpoint import CheckpointError
+from posebert_jax.config import apply_overrides, load_config
+from posebert_jax.store import MotionStore
+from posebert_jax.train import Trainer, pose_loss, resolve_model_config, train_and_evaluate
+
+
+@pytest.fixture(scope="module")
+def store_path(tmp_path_factory):
+    return write_tiny_store(tmp_path_factory.mktemp("store") / "tiny")
+
+
+def tiny_cfg(store_path, *extra):
+    return apply_overrides(load_config("tiny"), [f"data.store={store_path!r}", *extra])
+
+
+def test_pose_loss_matches_hand_computation():
+    rng = np.random.default_rng(0)
+    B, T, J = 2, 3, 2
+    pred = rng.normal(size=(B, T, J, 3, 3)).astype(np.float32)
+    gt = rng.normal(size=(B, T, J, 3, 3)).astype(np.float32)
+    mask = np.array([[1, 0, 1], [1, 1, 0]], np.float32)
+    valid = np.array([[1, 1, 1], [1, 1, 0]], np.float32)
+    batch = {"target_rotmats": gt, "mask": mask, "valid": valid}
+    loss, m = pose_loss({"rotmats": pred}, batch, masked_weight=3.0)
+    expected = 0.0
+    for b in range(B):
+        for t in range(T):
+            w = valid[b, t] * (3.0 if mask[b, t] == 0 else 1.0)
+            expected += w * np.sum((pred[b, t] - gt[b, t]) ** 2)
+    np.testing.assert_allclose(float(loss), expected / B, rtol=1e-5)
+    assert float(m["loss_pose"]) == pytest.approx(float(loss))
+
+
+def test_train_steps_reduce_loss_on_a_fixed_batch(store_path):
+    cfg = tiny_cfg(store_path, "model.dropout=0.0")
+    store = MotionStore.open(store_path)
+    trainer = Trainer(cfg, resolve_model_config(cfg, store))
+    from posebert_jax import data as data_lib
+    ds = data_lib.make_train_dataset(store, "train", window=8, batch_size=8, seed=0,
+                                     data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=cfg.augment)
+    batch = {k: jnp.asarray(v) for k, v in next(iter(ds)).items()}
+    state = trainer.init_state()
+    params, opt = state.params, state.opt_state
+    first = float(trainer.eval_step(params, batch)["loss"])
+    for s in range(40):
+        params, opt, m = trainer.train_step(params, opt, batch, jnp.asarray(s))
+    last = float(trainer.eval_step(params, batch)["loss"])
+    assert np.isfinite(last) and last < 0.7 * first
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def test_resume_is_exact(store_path, tmp_path):
+    """2N steps in one go == N steps, stop, resume, N more steps (same parameters)."""
+    common = ["train.eval_every=0", "ckpt.every=6", "train.log_every=3"]
+    full = train_and_evaluate(tiny_cfg(store_path, "train.steps=12", *common), tmp_path / "a",
+                              progress=False)
+    train_and_evaluate(tiny_cfg(store_path, "train.steps=6", *common), tmp_path / "b", progress=False)
+    resumed = train_and_evaluate(tiny_cfg(store_path, "train.steps=12", *common), tmp_path / "b",
+                                 progress=False)
+    assert full["steps"] == resumed["steps"] == 12
+    for a, b in zip(_leaves(full["last_params"]), _leaves(resumed["last_params"])):
+        np.testing.assert_array_equal(a, b)
+    # ... and training really moved the parameters.
+    init = Trainer(full["config"], full["model_config"]).init_state().params
+    assert any(not np.array_equal(a, b) for a, b in zip(_leaves(init), _leaves(full["last_params"])))
+    lines = [json.loads(x) for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert [l["step"] for l in lines if l["kind"] == "train"] == [3, 6, 9, 12]
+
+
+def test_best_checkpoint_and_outputs(store_path, tmp_path):
+    res = train_and_evaluate(tiny_cfg(store_path, "train.steps=10", "train.eval_every=5"),
+                             tmp_path / "run", progress=False)
+    assert res["best_step"] in (5, 10) and np.isfinite(res["best_val_loss"])
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["model"]["num_joints"] == 4 and saved["train"]["steps"] == 10
+    assert (tmp_path / "run" / "best" / str(res["best_step"])).is_dir()
+
+
+def test_corrupted_checkpoint_is_a_clear_error_and_is_kept(store_path, tmp_path):
+    cfg = tiny_cfg(store_path, "train.steps=4", "train.eval_every=0", "ckpt.every=4")
+    train_and_evaluate(cfg, tmp_path / "run", progress=False)
+    ckpt_dir = tmp_path / "run" / "checkpoints" / "4" / "state"
+    files = [p for p in ckpt_dir.rglob("*") if p.is_file() and p.stat().st_size > 0]
+    for p in files:  # damage every data file of the state item
+        p.write_bytes(b"\x00garbage" * 3)
+    before = {p: p.read_bytes() for p in files}
+    with pytest.raises(CheckpointError, match="checkpoints/4"):
+        train_and_evaluate(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=8)),
+                           tmp_path / "run", progress=False)
+    assert {p: p.read_bytes() for p in files} == before
+
+
+def test_incompatible_checkpoint_is_refused(store_path, tmp_path):
+    train_and_evaluate(tiny_cfg(store_path, "train.steps=4", "train.eval_every=0"), tmp_path / "run",
+                       progress=False)
+    with pytest.raises(CheckpointError, match="model.dim"):
+        train_and_evaluate(tiny_cfg(store_path, "train.steps=8", "train.eval_every=0", "model.dim=16",
+                                    "model.num_heads=2", "model.head_dim=8"),
+                           tmp_path / "run", progress=False)
