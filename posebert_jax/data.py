@@ -1,0 +1,589 @@
+"""The training pipeline: (sequence, start) windows of a MotionStore -> augmented, perturbed,
+batched model inputs, as a grain dataset. NumPy only (grain workers are separate processes).
+
+    ds = make_train_dataset("~/.cache/posebert-jax/data/lafan", "train", window=16,
+                            batch_size=32, seed=0)
+    it = iter(ds)
+    batch = next(it)              # dict of np.float32 arrays, keys below
+    state = it.get_state()        # JSON-serialisable; it.set_state(state) resumes exactly
+
+Pipeline (grain, all transforms picklable top-level classes)::
+
+    MapDataset.source(WindowSource)   one element per (sequence, start) window, start stride
+      .seed(seed).shuffle().repeat()  reshuffled every epoch (seed folded with the epoch), infinite
+      .random_map(WindowTransform)    per window: draw its augmentations (time-warp speed,
+                                      reversal, mirror, yaw, [camera placement]) and
+                                      perturbations (rotation noise, joint perturbation, frame
+                                      mask) and gather its source frames
+      .batch(batch_size, drop_remainder=True)
+      .random_map(BatchTransform)     per batch, vectorised: apply them (slerp, mirror, yaw,
+                                      [camera] -> clean targets; R @ exp(eps) -> noisy), replace
+                                      frames by another sequence's poses, encode the
+                                      representation (6D / keypoints via FK / 2D), keypoint
+                                      noise, zero the masked frames
+      .to_iter_dataset(ReadOptions)   background threads prefetch batches
+      [.mp_prefetch(num_workers)]     worker processes, each computing whole batches
+
+Every random draw comes from grain's per-element generators (seeded from `seed` and the element's
+index), so a pipeline is deterministic for a seed, identical for any number of workers, and the
+iterator state is just a position in the stream.
+
+Batch keys (all np.float32), exactly:
+  inputs (B, T, Din)          perturbed model inputs, zeros on masked / padded frames
+  mask (B, T)                 1 = frame visible to the model, 0 = masked or padding
+  valid (B, T)                1 = real frame, 0 = padding of a sequence shorter than T
+  target_rotmats (B, T, J, 3, 3)  clean (augmented) local rotations
+  target_root (B, T, 3)       clean root translation, metres (camera frame in camera mode)
+  target_transl (B, T, 3)     (x2d, y2d, log(1/z)) of the root joint -- camera variant only
+
+Short sequences (fewer than T frames) give one window padded at the end by repeating the last
+frame (so targets stay valid rotations), with valid = mask = 0 there (`DataConfig.pad_short`;
+False skips them).
+"""
+from __future__ import annotations
+
+import dataclasses
+import fnmatch
+import logging
+import math
+import os
+from pathlib import Path
+from typing import Any, Callable, Literal, Sequence
+
+import numpy as np
+
+from posebert_jax import augment as aug_lib
+from posebert_jax import masking as mask_lib
+from posebert_jax import representations as rep
+from posebert_jax.augment import AugmentConfig, MirrorSpec
+from posebert_jax.masking import MaskConfig
+
+__all__ = ["DataConfig", "WindowSource", "WindowTransform", "BatchTransform", "InputEncoder",
+           "make_train_dataset", "make_eval_windows", "input_dim", "no_augmentation",
+           "select_sequences", "BATCH_KEYS", "REPRESENTATIONS"]
+
+log = logging.getLogger(__name__)
+
+REPRESENTATIONS = ("rotations", "keypoints3d", "keypoints3d+2d")
+BATCH_KEYS = ("inputs", "mask", "valid", "target_rotmats", "target_root")  # + target_transl
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where the windows come from and what the model sees.
+
+    store: path of a prepared store folder. train_split: a split name or a tuple of names.
+    clips / exclude_clips: fnmatch patterns on a sequence's source clip (``SequenceInfo.clip``) or
+    its name; ``exclude_clips=("test2.bvh",)`` trains without any of test2.bvh, ``clips`` keeps
+    only matching sequences (None = all).
+    camera: the camera-centric variant (windows placed in front of a camera, ``target_transl`` in
+    the batch); None = on exactly for representation "keypoints3d+2d".
+    """
+    store: str = ""
+    train_split: str | tuple[str, ...] = "train"
+    window: int = 16
+    representation: Literal["rotations", "keypoints3d", "keypoints3d+2d"] = "rotations"
+    stride: int = 1                       # window start stride within a sequence
+    pad_short: bool = True                # sequences shorter than window: pad (True) or skip
+    clips: tuple[str, ...] | None = None
+    exclude_clips: tuple[str, ...] = ()
+    camera: bool | None = None
+    focal: float = rep.DEFAULT_FOCAL
+    image_size: tuple[int, int] = rep.DEFAULT_IMAGE_SIZE
+    read_threads: int = 2                 # grain threads computing batches in each process
+                                          # (0: in the calling thread, no background work)
+    prefetch_batches: int = 4             # batches buffered ahead (per process; 0 = none)
+
+    def __post_init__(self):
+        if self.representation not in REPRESENTATIONS:
+            raise ValueError(f"DataConfig.representation must be one of {REPRESENTATIONS}, got "
+                             f"{self.representation!r}")
+        if self.window < 1 or self.stride < 1:
+            raise ValueError(f"DataConfig: window and stride must be >= 1, got {self.window}, "
+                             f"{self.stride}")
+
+    @property
+    def use_camera(self) -> bool:
+        return self.representation.endswith("+2d") if self.camera is None else bool(self.camera)
+
+
+def input_dim(data_cfg: DataConfig, *, num_joints: int) -> int:
+    """Per-frame input size: J*6 (rotations), 3J+6 (keypoints3d), 5J+6 (keypoints3d+2d)."""
+    r = data_cfg.representation
+    if r == "rotations":
+        return 6 * num_joints
+    if r == "keypoints3d":
+        return 3 * num_joints + 6
+    return 5 * num_joints + 6
+
+
+def no_augmentation(aug_cfg: AugmentConfig | None = None) -> AugmentConfig:
+    """The same config with every random augmentation off (validation batches); the camera
+    placement stays but is fixed (middle of the depth range, image centre)."""
+    return dataclasses.replace(aug_cfg or AugmentConfig(), yaw=False, mirror=False,
+                               time_warp=False, reverse=False, random_placement=False)
+
+
+# ============================================================================================
+# store access
+
+def _open_store(store):
+    if isinstance(store, (str, os.PathLike)):
+        from posebert_jax.store import MotionStore
+        return MotionStore.open(Path(store).expanduser())
+    return store
+
+
+def _store_label(store) -> str:
+    return str(getattr(store, "path", type(store).__name__))
+
+
+def _clip_of(seq) -> str:
+    clip = getattr(seq, "clip", None)
+    if clip is None:
+        clip = (getattr(seq, "meta", None) or {}).get("clip", seq.name)
+    return str(clip)
+
+
+def _matches(seq, patterns) -> bool:
+    keys = (_clip_of(seq), str(seq.name))
+    return any(fnmatch.fnmatchcase(k, p) for p in patterns for k in keys)
+
+
+def select_sequences(store, split: str | Sequence[str], *, clips: Sequence[str] | None = None,
+                     exclude_clips: Sequence[str] = (),
+                     sequence_filter: Callable[[Any], bool] | None = None) -> list[int]:
+    """Indices of the store's sequences in ``split`` (a name or several), filtered by clip patterns
+    (see `DataConfig`) and an optional predicate on the SequenceInfo. Raises ValueError naming the
+    store when a split does not exist or nothing is left."""
+    splits = [split] if isinstance(split, str) else list(split)
+    present = {s.split for s in store.sequences}
+    missing = [s for s in splits if s not in present]
+    if missing:
+        raise ValueError(f"{_store_label(store)}: no split(s) {missing} (splits: {sorted(present)})")
+    out = []
+    for i, s in enumerate(store.sequences):
+        if s.split not in splits:
+            continue
+        if clips is not None and not _matches(s, clips):
+            continue
+        if exclude_clips and _matches(s, exclude_clips):
+            continue
+        if sequence_filter is not None and not sequence_filter(s):
+            continue
+        out.append(i)
+    if not out:
+        raise ValueError(f"{_store_label(store)}: no sequences left in split(s) {splits} with clips="
+                         f"{clips}, exclude_clips={list(exclude_clips)}")
+    return out
+
+
+class WindowSource:
+    """grain random-access source over the (sequence, start) windows of a store.
+
+    Windows of length ``window`` start every ``stride`` frames (plus one flush with the end of
+    the sequence, so the tail is seen); a sequence shorter than ``window`` gives one window at 0
+    if ``pad_short``. Element i is a dict: ``rot6d`` (L, J, 6) and ``root`` (L, 3) float32 of a
+    span of L = min(context, sequence length) frames containing the window (``context`` >=
+    window leaves room for time-warping faster than real time), ``offset`` = window start - span
+    start, ``seq`` and ``start`` (sequence index and window start in it).
+
+    Pickles without its arrays when the store is a folder on disk (each grain worker memory-maps
+    the files itself), so a 40-hour store is never copied between processes.
+    """
+
+    def __init__(self, store, split: str | Sequence[str], window: int, *, stride: int = 1,
+                 pad_short: bool = True, context: int | None = None,
+                 clips: Sequence[str] | None = None, exclude_clips: Sequence[str] = (),
+                 sequence_filter: Callable[[Any], bool] | None = None):
+        store = _open_store(store)
+        self.window = int(window)
+        self.context = max(int(context or window), self.window)
+        seqs = select_sequences(store, split, clips=clips, exclude_clips=exclude_clips,
+                                sequence_filter=sequence_filter)
+        seq_idx, starts = [], []
+        for i in seqs:
+            n = int(store.sequences[i].length)
+            if n >= self.window:
+                st = np.arange(0, n - self.window + 1, int(stride))
+                if st[-1] != n - self.window:
+                    st = np.append(st, n - self.window)
+            elif pad_short:
+                st = np.zeros(1, np.int64)
+            else:
+                continue
+            seq_idx.append(np.full(len(st), i))
+            starts.append(st)
+        if not seq_idx:
+            raise ValueError(f"{_store_label(store)}: split {split!r} has no sequence of at least "
+                             f"{self.window} frames (pad_short=False)")
+        self.seq_index = np.concatenate(seq_idx).astype(np.int64)
+        self.starts = np.concatenate(starts).astype(np.int64)
+        self.seq_start = np.array([s.start for s in store.sequences], np.int64)
+        self.seq_length = np.array([s.length for s in store.sequences], np.int64)
+        self.sequence_names = tuple(str(s.name) for s in store.sequences)
+        path = getattr(store, "path", None)
+        self._path = (str(path) if path is not None and (Path(path) / "rotations.npy").is_file()
+                      else None)
+        self._arrays = (store.rotations, store.root_translation)
+        if self._path is None:  # an in-memory store: pickle its arrays
+            self._arrays = (np.asarray(store.rotations, np.float32),
+                            np.asarray(store.root_translation, np.float32))
+
+    def __getstate__(self):
+        st = self.__dict__.copy()
+        if self._path is not None:
+            st["_arrays"] = None
+        return st
+
+    def _get_arrays(self):
+        if self._arrays is None:
+            p = Path(self._path)
+            self._arrays = (np.load(p / "rotations.npy", mmap_mode="r"),
+                            np.load(p / "root_translation.npy", mmap_mode="r"))
+        return self._arrays
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def __getitem__(self, i: int) -> dict:
+        i = int(i)
+        s, start = int(self.seq_index[i]), int(self.starts[i])
+        n = int(self.seq_length[s])
+        L = min(self.context, n)
+        a = min(start, n - L)  # the span [a, a + L) holds the window and up to L - T frames after
+        rot, root = self._get_arrays()
+        f0 = int(self.seq_start[s]) + a
+        return {"rot6d": np.array(rot[f0:f0 + L], np.float32),
+                "root": np.array(root[f0:f0 + L], np.float32),
+                "offset": start - a, "seq": s, "start": start}
+
+    def __repr__(self):
+        return (f"WindowSource({self._path or 'in-memory'}, windows={len(self)}, "
+                f"T={self.window}, context={self.context})")
+
+
+# ============================================================================================
+# per-window transform: augment, then perturb
+
+class WindowTransform:
+    """grain random map (callable(element, rng)): draws everything random about one window.
+
+    Why split the work: NumPy pays ~µs per call whatever the array size, so the maths (6D to
+    matrices, slerp, mirror, rotations, noise) runs once per *batch* in `BatchTransform`, ~10x
+    faster than per window; this per-window step only draws the window's random choices (with
+    the window's own generator, so results do not depend on batching or workers) and gathers its
+    source frames. Output (float32 unless noted):
+      rot6d_0, rot6d_1 (T, J, 6) and w (T,): frame t = slerp(rot6d_0[t], rot6d_1[t], w[t])
+        (time-warp at a random speed; time reversal is an index reversal here);
+      root (T, 3) root translation (already interpolated); valid (T,), mask (T,);
+      mirror () 1.0 = mirror this window; yaw () angle (rad); camera (3,) depth, x2d, y2d of the
+      placement (camera mode only); eps (T, J, 3) rotation noise + joint perturbation.
+    """
+
+    def __init__(self, window: int, aug_cfg: AugmentConfig, mask_cfg: MaskConfig, *,
+                 num_joints: int, camera: bool = False, can_mirror: bool = True):
+        self.T = int(window)
+        self.J = int(num_joints)
+        self.aug = aug_cfg
+        self.mask_cfg = mask_cfg
+        self.camera = camera
+        self.can_mirror = can_mirror and aug_cfg.mirror
+
+    def _times(self, rng, L: int, offset: int) -> tuple[float, float, int]:
+        """(start time in the span, speed, number of valid frames)."""
+        T, a = self.T, self.aug
+        if L < T:  # short sequence: as is, padded
+            return 0.0, 1.0, L
+        speed = 1.0
+        if a.time_warp and rng.random() < a.time_warp_prob:
+            speed = math.exp(rng.uniform(math.log(a.speed_min), math.log(a.speed_max)))
+            speed = min(speed, (L - 1) / max(T - 1, 1))  # cannot play faster than the span allows
+        t0 = min(float(offset), (L - 1) - speed * (T - 1))
+        if speed == 1.0:
+            t0 = float(int(round(t0)))  # stay on frames: exact copies
+        return max(t0, 0.0), speed, T
+
+    def __call__(self, element: dict, rng: np.random.Generator) -> dict:
+        T, a = self.T, self.aug
+        rot6d, root = element["rot6d"], element["root"]
+        L = rot6d.shape[0]
+        t0, speed, nvalid = self._times(rng, L, int(element["offset"]))
+        if nvalid == T:
+            i0, i1, w = aug_lib.warp_indices(T, speed, t0, L)
+        else:  # pad by repeating the last frame
+            i0 = i1 = np.minimum(np.arange(T), nvalid - 1)
+            w = np.zeros(T, np.float32)
+        if a.reverse and rng.random() < a.reverse_prob:
+            # reversed playback = the same resampled frames in reverse order
+            r = aug_lib.time_reverse(np.arange(T), nvalid)
+            i0, i1, w = i0[r], i1[r], w[r]
+        tr = root[i0] + w[:, None] * (root[i1] - root[i0])
+        out = {"rot6d_0": rot6d[i0], "rot6d_1": rot6d[i1], "w": w,
+               "root": tr.astype(np.float32),
+               "mirror": np.float32(self.can_mirror and rng.random() < a.mirror_prob),
+               "yaw": np.float32(np.deg2rad(rng.uniform(-a.yaw_range_deg, a.yaw_range_deg))
+                                 if a.yaw else 0.0)}
+        if self.camera:
+            if a.random_placement:
+                cam = [rng.uniform(a.depth_min, a.depth_max),
+                       *rng.uniform(-a.image_extent, a.image_extent, size=2)]
+            else:
+                cam = [0.5 * (a.depth_min + a.depth_max), 0.0, 0.0]
+            out["camera"] = np.asarray(cam, np.float32)
+        out["eps"], out["mask"] = mask_lib.sample_window_perturbation(rng, T, self.J, nvalid,
+                                                                      self.mask_cfg)
+        valid = np.zeros(T, np.float32)
+        valid[:nvalid] = 1.0
+        out["valid"] = valid
+        return out
+
+    random_map = __call__
+
+
+# ============================================================================================
+# representation encoder and the batch-level transform
+
+class InputEncoder:
+    """Rotations (..., T, J, 3, 3) + root (..., T, 3) -> model inputs (..., T, Din) for one
+    representation of one skeleton (picklable; see `representations`).
+
+    "rotations": 6D of every joint. "keypoints3d": FK joint positions -> `keypoints_to_input`
+    (bone lengths normalised to the skeleton's rest lengths; canonical frame from the joint
+    names). "keypoints3d+2d": that plus `project_to_2d` of the (camera-frame) joint positions.
+    ``keypoint_noise`` (metres) is added to the FK positions before encoding.
+    """
+
+    def __init__(self, representation: str, skeleton, *, focal: float = rep.DEFAULT_FOCAL,
+                 image_size=rep.DEFAULT_IMAGE_SIZE, canonical: rep.CanonicalSpec | None = None):
+        if representation not in REPRESENTATIONS:
+            raise ValueError(f"InputEncoder: unknown representation {representation!r}")
+        self.representation = representation
+        self.parents = tuple(int(p) for p in skeleton.parents)
+        self.offsets = np.asarray(skeleton.offsets, np.float32)
+        self.lengths = rep.bone_lengths(self.offsets)
+        self.focal, self.image_size = float(focal), tuple(image_size)
+        self.canonical = None
+        if representation != "rotations":
+            self.canonical = canonical or rep.canonical_spec(skeleton.names)
+
+    def positions(self, rotmats, root) -> np.ndarray:
+        return rep.forward_kinematics_np(np.asarray(rotmats, np.float32), self.offsets,
+                                         self.parents, np.asarray(root, np.float32))[1]
+
+    def __call__(self, rotmats, root, *, rng: np.random.Generator | None = None,
+                 keypoint_noise: float = 0.0) -> np.ndarray:
+        if self.representation == "rotations":
+            return rep.rotations_to_input(rotmats)
+        p = self.positions(rotmats, root)
+        if keypoint_noise > 0 and rng is not None:
+            p = mask_lib.keypoint_noise(rng, p, keypoint_noise)
+        x = rep.keypoints_to_input(p, self.parents, self.lengths, self.canonical)
+        if self.representation == "keypoints3d+2d":
+            x = np.concatenate([x, rep.project_to_2d(p, self.focal, self.image_size)], -1)
+        return x
+
+    def transl_target(self, root) -> np.ndarray:
+        """(x2d, y2d, log 1/z) of the root joint (offsets[0] + root), camera frame."""
+        return rep.translation_target(np.asarray(root, np.float32) + self.offsets[0],
+                                      self.focal, self.image_size)
+
+
+class BatchTransform:
+    """grain random map (callable(batch, rng)) on a batch of `WindowTransform` outputs: applies
+    the drawn augmentations and perturbations vectorised over the batch -> the final batch dict.
+
+    Order: slerp (time-warp) -> mirror -> yaw -> [camera placement] = clean targets;
+    noisy = targets @ exp(eps) -> frames replaced by other sequences' poses -> encoded inputs
+    (keypoint noise for keypoint representations) -> zeros on masked frames.
+    """
+
+    def __init__(self, encoder: InputEncoder, mask_cfg: MaskConfig, *, up_axis: str = "y",
+                 mirror_spec: MirrorSpec | None = None, camera: bool = False,
+                 aug_cfg: AugmentConfig | None = None):
+        self.encoder = encoder
+        self.mask_cfg = mask_cfg
+        self.up_axis = up_axis
+        self.mirror_spec = mirror_spec
+        self.camera = camera
+        self.min_depth = (aug_cfg or AugmentConfig()).min_depth
+
+    def clean(self, b: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The augmented clean motion (targets) of a batch: (rotmats (B,T,J,3,3), root (B,T,3))."""
+        off = self.encoder.offsets[0]
+        R = rep.sixd_to_rotmat_np(b["rot6d_0"])
+        w = b["w"]
+        moving = w > 0  # frames between two source frames (time-warped windows only)
+        if moving.any():
+            R1 = rep.sixd_to_rotmat_np(b["rot6d_1"][moving])
+            R[moving] = rep.slerp_rotmat_np(R[moving], R1, np.broadcast_to(
+                w[moving][:, None], R1.shape[:-2]))
+        tr = b["root"]
+        flip = b["mirror"] > 0
+        if self.mirror_spec is not None and flip.any():
+            R[flip], tr_m = aug_lib.mirror(R[flip], tr[flip], self.mirror_spec)
+            tr = tr.copy()
+            tr[flip] = tr_m
+        if np.any(b["yaw"]):
+            R, tr = aug_lib.yaw_rotate(R, tr, off, b["yaw"], self.up_axis)
+        if self.camera:
+            c = b["camera"]
+            R, tr = aug_lib.place_in_camera(R, tr, off, depth=c[:, 0], image_xy=c[:, 1:],
+                                            up_axis=self.up_axis, focal=self.encoder.focal,
+                                            image_size=self.encoder.image_size,
+                                            min_depth=self.min_depth)
+        return np.ascontiguousarray(R, np.float32), np.ascontiguousarray(tr, np.float32)
+
+    def __call__(self, batch: dict, rng: np.random.Generator) -> dict:
+        m = self.mask_cfg
+        R, tr = self.clean(batch)
+        noisy = mask_lib.apply_rotation_noise(R, batch["eps"]) if np.any(batch["eps"]) else R
+        if m.random_pose:
+            noisy, _ = mask_lib.replace_with_other_sequence(rng, noisy, m.random_pose_fraction)
+        x = self.encoder(noisy, tr, rng=rng,
+                         keypoint_noise=m.keypoint_noise_std if m.keypoint_noise else 0.0)
+        mask = batch["mask"]
+        out = {"inputs": np.ascontiguousarray(x * mask[..., None], np.float32),
+               "mask": mask, "valid": batch["valid"], "target_rotmats": R, "target_root": tr}
+        if self.camera:
+            out["target_transl"] = self.encoder.transl_target(tr)
+        return out
+
+    random_map = __call__
+
+
+# ============================================================================================
+# datasets
+
+def _up_axis(store, aug_cfg: AugmentConfig) -> str:
+    if aug_cfg.up_axis is not None:
+        return aug_cfg.up_axis
+    up = (getattr(store, "manifest", None) or {}).get("up_axis", "y")
+    if up not in aug_lib.AXES:
+        raise ValueError(f"{_store_label(store)}: manifest up_axis {up!r} is not 'x', 'y' or 'z'")
+    return up
+
+
+def _mirror_spec(store, aug_cfg: AugmentConfig, up_axis: str) -> MirrorSpec | None:
+    if not aug_cfg.mirror:
+        return None
+    sk = store.skeleton
+    try:
+        return MirrorSpec.from_skeleton(sk.names, sk.parents, sk.offsets, up_axis=up_axis,
+                                        tolerance=aug_cfg.mirror_tolerance)
+    except ValueError as e:
+        log.warning("%s: mirroring disabled: %s", _store_label(store), e)
+        return None
+
+
+class _PlainArrays:
+    """Batch of (shared-memory) arrays -> batch of ordinary np.ndarray copies."""
+
+    def __call__(self, batch: dict) -> dict:
+        return {k: np.array(v) for k, v in batch.items()}
+
+
+def make_train_dataset(store, split: str | Sequence[str], *, window: int, batch_size: int,
+                       seed: int, data_cfg: DataConfig | None = None,
+                       mask_cfg: MaskConfig | None = None, aug_cfg: AugmentConfig | None = None,
+                       num_workers: int = 0,
+                       sequence_filter: Callable[[Any], bool] | None = None):
+    """The infinite training stream of batches (see the module docstring) as a grain IterDataset.
+
+    ``iter(ds)`` gives an iterator with ``get_state()`` / ``set_state(state)``; the state is a
+    small JSON-serialisable dict, so a resumed run sees exactly the batches it would have seen.
+    store: a folder path or an opened MotionStore (or any object with the same attributes).
+    split: a split name or a list of names; ``data_cfg.clips`` / ``exclude_clips`` and
+    ``sequence_filter`` (a predicate on SequenceInfo, applied once here) select sequences.
+    num_workers > 0 computes batches in that many grain worker processes (spawned: call from
+    under ``if __name__ == "__main__":`` in scripts); the batches are identical to num_workers=0.
+    """
+    import grain
+
+    data_cfg = data_cfg or DataConfig()
+    mask_cfg = mask_cfg or MaskConfig()
+    aug_cfg = aug_cfg or AugmentConfig()
+    store = _open_store(store)
+    if batch_size < 1:
+        raise ValueError(f"make_train_dataset: batch_size must be >= 1, got {batch_size}")
+    up = _up_axis(store, aug_cfg)
+    camera = data_cfg.use_camera
+    context = int(math.ceil(aug_cfg.max_speed * (window - 1))) + 1
+    src = WindowSource(store, split, window, stride=data_cfg.stride, pad_short=data_cfg.pad_short,
+                       context=context, clips=data_cfg.clips, exclude_clips=data_cfg.exclude_clips,
+                       sequence_filter=sequence_filter)
+    sk = store.skeleton
+    mirror_spec = _mirror_spec(store, aug_cfg, up)
+    wt = WindowTransform(window, aug_cfg, mask_cfg, num_joints=sk.num_joints, camera=camera,
+                         can_mirror=mirror_spec is not None)
+    enc = InputEncoder(data_cfg.representation, sk, focal=data_cfg.focal,
+                       image_size=data_cfg.image_size)
+    bt = BatchTransform(enc, mask_cfg, up_axis=up, mirror_spec=mirror_spec, camera=camera,
+                        aug_cfg=aug_cfg)
+    ds = (grain.MapDataset.source(src).seed(int(seed)).shuffle().repeat()
+          .random_map(wt).batch(int(batch_size), drop_remainder=True).random_map(bt))
+    ids = ds.to_iter_dataset(grain.ReadOptions(num_threads=max(0, data_cfg.read_threads),
+                                               prefetch_buffer_size=max(0, data_cfg.prefetch_batches)))
+    if num_workers > 0:
+        ids = ids.mp_prefetch(grain.MultiprocessingOptions(
+            num_workers=int(num_workers), per_worker_buffer_size=max(1, data_cfg.prefetch_batches)))
+        # worker batches arrive as views of shared memory; plain copies free it at once (and
+        # avoid grain's noisy shared-memory clean-up at interpreter exit)
+        ids = ids.map(_PlainArrays())
+    return ids
+
+
+def make_eval_windows(store, split: str | Sequence[str], T: int, stride: int | None = None, *,
+                      data_cfg: DataConfig | None = None, aug_cfg: AugmentConfig | None = None,
+                      clips: Sequence[str] | None = None, exclude_clips: Sequence[str] = (),
+                      sequence_filter: Callable[[Any], bool] | None = None) -> dict:
+    """Clean windows of a split for evaluation, as one dict of stacked arrays (N windows).
+
+    Windows start every ``stride`` (default T) frames; a last window padded at the end (valid 0)
+    covers the remainder, so with stride = T every real frame appears exactly once. Keys:
+    inputs (N, T, Din) clean inputs of ``data_cfg.representation``, mask (= valid), valid,
+    target_rotmats (N, T, J, 3, 3), target_root (N, T, 3), positions (N, T, J, 3) joint positions
+    (metres; by FK of the targets), sequence (N,) int64 store sequence index, start (N,) int64;
+    in camera mode the windows are placed at the fixed camera placement and target_transl added.
+    """
+    data_cfg = data_cfg or DataConfig()
+    aug_cfg = no_augmentation(aug_cfg)
+    store = _open_store(store)
+    T = int(T)
+    stride = int(stride or T)
+    seqs = select_sequences(store, split, clips=clips, exclude_clips=exclude_clips,
+                            sequence_filter=sequence_filter)
+    sk = store.skeleton
+    enc = InputEncoder(data_cfg.representation, sk, focal=data_cfg.focal,
+                       image_size=data_cfg.image_size)
+    frames, valid, seq_of, start_of = [], [], [], []
+    for i in seqs:
+        s = store.sequences[i]
+        n = int(s.length)
+        st = list(range(0, max(n - T, 0) + 1, stride))
+        if st[-1] + T < n:
+            st.append(st[-1] + stride)
+        st = np.asarray(st)
+        t = st[:, None] + np.arange(T)[None]
+        valid.append((t < n).astype(np.float32))
+        frames.append(int(s.start) + np.minimum(t, n - 1))
+        seq_of.append(np.full(len(st), i))
+        start_of.append(st)
+    frames = np.concatenate(frames)
+    rot = rep.sixd_to_rotmat_np(np.asarray(store.rotations[frames.reshape(-1)], np.float32))
+    rot = rot.reshape(*frames.shape, *rot.shape[1:]).astype(np.float32)
+    root = np.asarray(store.root_translation[frames.reshape(-1)], np.float32).reshape(*frames.shape, 3)
+    out = {}
+    if data_cfg.use_camera:
+        up = _up_axis(store, aug_cfg)
+        rot, root = aug_lib.random_camera_placement(None, rot, root, sk.offsets[0], aug_cfg,
+                                                    up_axis=up, focal=data_cfg.focal,
+                                                    image_size=data_cfg.image_size)
+        out["target_transl"] = enc.transl_target(root)
+    valid = np.concatenate(valid)
+    out.update(inputs=(enc(rot, root) * valid[..., None]).astype(np.float32), mask=valid.copy(),
+               valid=valid, target_rotmats=rot, target_root=root,
+               positions=enc.positions(rot, root).astype(np.float32),
+               sequence=np.concatenate(seq_of).astype(np.int64),
+               start=np.concatenate(start_of).astype(np.int64))
+    return out

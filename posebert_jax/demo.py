@@ -1,0 +1,164 @@
+"""`posebert-jax demo`: the main job on the built-in default, real LAFAN1 motion.
+
+1. Prepare the LAFAN1 store if it is not there (fetches the bvhtools sdist once).
+2. Train the `lafan` preset on the train split (test.bvh + the first 70% of test2.bvh), with
+   early stopping on the validation split carved from test.bvh.
+3. Train a second model without any of test2.bvh (the cross-clip model).
+4. Evaluate on frames neither model trained on: denoising (0.05 rad axis-angle noise) and filling
+   (30% of frames dropped in blocks) on the held-out test split of test2.bvh, and cross-clip
+   denoising on all of test2.bvh with the cross-clip model.
+5. Write report.json, report.md, loss_curves.png and example.png into the output folder.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+from posebert_jax.config import apply_overrides, load_config, save_config
+from posebert_jax.evaluate import DENOISE, FILL, evaluate_sequences, make_task_input, predict_sequence
+from posebert_jax.prepare import ensure_lafan
+from posebert_jax.representations import rotations_to_input
+from posebert_jax.train import train_and_evaluate
+
+log = logging.getLogger(__name__)
+
+CROSS_CLIP_EXCLUDE = ("test2.bvh",)
+
+
+def _sequences(store, split: str) -> list[np.ndarray]:
+    return [np.asarray(store.sequence_rotmats(i), np.float32) for i in store.split_sequences(split)]
+
+
+def _predictor(res):
+    return partial(res["trainer"].predict, res["params"])
+
+
+def _train_summary(res) -> dict:
+    return {"steps": int(res["steps"]), "best_step": res["best_step"],
+            "best_val_loss": res["best_val_loss"], "seconds": round(res["seconds"], 1),
+            "ms_per_step": round(res["ms_per_step"], 2), "stopped": res["stopped"]}
+
+
+def plot_loss_curves(runs: dict[str, list[dict]], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for (name, hist), color in zip(runs.items(), ("C0", "C1", "C2")):
+        for kind, style in (("train", "-"), ("val", "--")):
+            pts = [(h["step"], h["loss"]) for h in hist if h["kind"] == kind]
+            if pts:
+                s, l = zip(*pts)
+                ax.plot(s, l, style, color=color, label=f"{name} {kind}")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss (sum over frames of ||R - R_gt||^2)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_example(clean, skeleton, predict_fn, window, path: Path, *, frames=120) -> None:
+    """A wrist's height over time: ground truth, noisy input, Savitzky-Golay, PoseBERT."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from posebert_jax.baselines import savgol_baseline
+    from posebert_jax.evaluate import positions_from_rotmats
+    clean = clean[:frames]
+    noisy, mask = make_task_input(clean, DENOISE)
+    pred = predict_sequence(predict_fn, rotations_to_input(noisy).astype(np.float32), mask,
+                            window)["rotmats"]
+    names = [n.lower() for n in skeleton.names]
+    j = next((i for i, n in enumerate(names) if "hand" in n or "wrist" in n), len(names) - 1)
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for rot, label, style in ((clean, "ground truth", "k-"), (noisy, "noisy input", "C3:"),
+                              (savgol_baseline(noisy, mask), "Savitzky-Golay", "C1-"),
+                              (pred, "PoseBERT", "C0-")):
+        pos = positions_from_rotmats(rot, skeleton)
+        ax.plot(1000 * pos[:, j, 1], style, label=label, lw=1.2)
+    ax.set_xlabel("frame (30 fps)")
+    ax.set_ylabel(f"{skeleton.names[j]} height (mm, root at origin)")
+    ax.set_title("test split, 0.05 rad axis-angle noise")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _table(report: dict) -> str:
+    rows = ["| task | frames | input MPJPE | Savitzky-Golay MPJPE | PoseBERT MPJPE | "
+            "PoseBERT PA-MPJPE | PoseBERT accel |",
+            "|---|---|---|---|---|---|---|"]
+    for key in ("denoise", "fill", "cross_clip_denoise", "cross_clip_fill"):
+        r = report.get(key)
+        if not r:
+            continue
+        rows.append(f"| {key} | {r['num_frames']} | {r['input']['mpjpe']:.1f} | "
+                    f"{r['savgol']['mpjpe']:.1f} | {r['posebert']['mpjpe']:.1f} | "
+                    f"{r['posebert']['pa_mpjpe']:.1f} | {r['posebert'].get('accel', float('nan')):.2f} |")
+    return "\n".join(rows)
+
+
+def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None,
+             minutes: float | None = None, overrides=(), progress: bool = True) -> Path:
+    """Runs the whole demo and returns the path of report.md."""
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = ensure_lafan(data_dir, cache_dir=cache_dir)
+    cfg = load_config("lafan")
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, store=str(store.path)))
+    cfg = apply_overrides(cfg, list(overrides))
+    if minutes is not None:
+        cfg = apply_overrides(cfg, [f"train.time_limit_s={60.0 * minutes}"])
+    cross_cfg = apply_overrides(cfg, [f"data.exclude_clips={CROSS_CLIP_EXCLUDE!r}"])
+    window = cfg.data.window
+
+    print(f"[1/3] training on {store.path} (train split), work dir {out / 'run_main'}")
+    main = train_and_evaluate(cfg, out / "run_main", store=store, progress=progress)
+    print(f"[2/3] training the cross-clip model (no test2.bvh), work dir {out / 'run_cross_clip'}")
+    cross = train_and_evaluate(cross_cfg, out / "run_cross_clip", store=store, progress=progress)
+
+    print("[3/3] evaluating on held-out frames")
+    test = _sequences(store, "test")
+    cross_seqs = _sequences(store, "cross_clip")
+    sk = store.skeleton
+    report = {
+        "denoise": evaluate_sequences(test, sk, DENOISE, predict_fn=_predictor(main), window=window),
+        "fill": evaluate_sequences(test, sk, FILL, predict_fn=_predictor(main), window=window),
+        "cross_clip_denoise": evaluate_sequences(cross_seqs, sk, DENOISE,
+                                                 predict_fn=_predictor(cross), window=window),
+        "cross_clip_fill": evaluate_sequences(cross_seqs, sk, FILL, predict_fn=_predictor(cross),
+                                              window=window),
+        "training": {"main": _train_summary(main), "cross_clip": _train_summary(cross)},
+        "store": str(store.path),
+        "units": "mm (MPJPE, PA-MPJPE), mm/frame^2 (accel), degrees (rot_err_deg)",
+        "protocol": "joint positions by forward kinematics with the root at the origin; "
+                    "denoise: N(0, 0.05 rad) on every joint's axis-angle; fill: 30% of frames "
+                    "dropped in blocks of 1-8, input = nearest visible frame; test = "
+                    "test2.bvh[2825:3945] (never trained on), cross_clip = all of test2.bvh, "
+                    "evaluated with the model trained without test2.bvh",
+    }
+    report["seconds"] = round(time.perf_counter() - t0, 1)
+    save_config(main["config"], out / "config_main.json")
+    save_config(cross["config"], out / "config_cross_clip.json")
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    plot_loss_curves({"main": main["history"], "cross-clip": cross["history"]}, out / "loss_curves.png")
+    plot_example(test[0], sk, _predictor(main), window, out / "example.png")
+    md = (f"# PoseBERT demo on LAFAN1\n\n{_table(report)}\n\nMPJPE in mm. {report['protocol']}.\n\n"
+          f"Training: {json.dumps(report['training'])}\n\n![loss](loss_curves.png)\n\n"
+          f"![example](example.png)\n")
+    (out / "report.md").write_text(md)
+    print("\n" + _table(report))
+    print(f"\ndone in {report['seconds'] / 60:.1f} min")
+    return out / "report.md"

@@ -1,0 +1,127 @@
+"""Masks and perturbations: bounds, contiguity, statistics, and inputs never modified."""
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation as Rot
+
+from posebert_jax import masking as M
+
+
+def runs_of_zeros(mask):
+    """Lengths of the maximal runs of 0 in a 1-D mask (reference, plain Python)."""
+    out, n = [], 0
+    for v in list(mask) + [1]:
+        if v == 0:
+            n += 1
+        elif n:
+            out.append(n)
+            n = 0
+    return out
+
+
+@pytest.mark.parametrize("T,lower,upper", [(16, 0.0, 0.25), (16, 0.1, 0.5), (76, 0.2, 0.4),
+                                           (5, 0.0, 1.0), (16, 0.125, 0.125)])
+@pytest.mark.parametrize("blocks", [True, False])
+def test_mask_fraction_within_bounds(T, lower, upper, blocks):
+    rng = np.random.default_rng(0)
+    counts = set()
+    for _ in range(300):
+        m = M.sample_mask(rng, T, lower, upper, blocks=blocks, block_len=(2, 6))
+        assert m.shape == (T,) and m.dtype == np.float32
+        assert set(np.unique(m)) <= {0.0, 1.0}
+        frac = 1 - m.mean()
+        assert lower - 1e-9 <= frac <= upper + 1e-9
+        counts.add(int(T - m.sum()))
+    # every admissible count is drawn (uniform over the integers in [ceil(lT), floor(uT)])
+    assert counts == set(range(int(np.ceil(lower * T - 1e-9)), int(np.floor(upper * T + 1e-9)) + 1))
+
+
+def test_block_masks_are_contiguous_runs():
+    rng = np.random.default_rng(1)
+    bmin, bmax = 3, 5
+    for _ in range(300):
+        m = M.sample_mask(rng, 40, 0.2, 0.5, blocks=True, block_len=(bmin, bmax))
+        runs = runs_of_zeros(m)
+        # all runs have a drawn length, except at most one cut short to hit the exact count
+        short = [r for r in runs if r < bmin]
+        assert len(short) <= 1
+        assert all(r <= bmax for r in runs)
+    # T = 16, up to 4 frames, blocks of >= 2: at most 2 separate blocks
+    for _ in range(200):
+        assert len(runs_of_zeros(M.sample_mask(rng, 16, 0.0, 0.25, blocks=True,
+                                               block_len=(2, 8)))) <= 2
+
+
+def test_mask_deterministic_for_a_seed():
+    a = [M.sample_mask(np.random.default_rng(5), 16, 0, 0.5) for _ in range(3)]
+    assert all(np.array_equal(a[0], x) for x in a)
+
+
+def test_rotation_noise_statistics_and_input_untouched():
+    rng = np.random.default_rng(0)
+    R = Rot.random(4000, random_state=0).as_matrix().astype(np.float32).reshape(100, 40, 3, 3)
+    R0 = R.copy()
+    std = 0.05
+    N = M.rotation_noise(rng, R, std)
+    np.testing.assert_array_equal(R, R0)
+    # R^T N = exp(eps): its angle |eps| has the Maxwell mean 2 std sqrt(2 / pi)
+    rel = Rot.from_matrix((np.swapaxes(R, -1, -2) @ N).reshape(-1, 3, 3).astype(np.float64))
+    ang = np.linalg.norm(rel.as_rotvec(), axis=-1)
+    assert abs(ang.mean() - 2 * std * np.sqrt(2 / np.pi)) < 0.002
+    # rotvec components in the joint frame are N(0, std^2)
+    assert abs(rel.as_rotvec().std() - std) < 0.002
+    np.testing.assert_array_equal(M.rotation_noise(rng, R, 0.0), R)
+
+
+def test_perturb_random_joints_fraction():
+    rng = np.random.default_rng(2)
+    R = np.broadcast_to(np.eye(3, dtype=np.float32), (200, 24, 3, 3)).copy()
+    P = M.perturb_random_joints(rng, R, 0.1, 0.5)
+    changed = np.abs(P - R).max(axis=(-1, -2)) > 1e-6
+    assert abs(changed.mean() - 0.1) < 0.01
+    np.testing.assert_array_equal(R, np.broadcast_to(np.eye(3), R.shape))
+
+
+def test_replace_with_other_sequence():
+    rng = np.random.default_rng(3)
+    B, T = 6, 16
+    poses = np.arange(B * T * 2, dtype=np.float32).reshape(B, T, 2)  # every frame unique
+    orig = poses.copy()
+    out, rep = M.replace_with_other_sequence(rng, poses, 0.3)
+    np.testing.assert_array_equal(poses, orig)
+    assert abs(rep.mean() - 0.3) < 0.1
+    np.testing.assert_array_equal(out[~rep], poses[~rep])
+    for b, t in zip(*np.nonzero(rep)):
+        src = np.argwhere((poses == out[b, t]).all(-1))
+        assert len(src) == 1 and src[0, 0] != b  # a pose of another sequence
+    # B = 1: another frame of the same sequence
+    out1, rep1 = M.replace_with_other_sequence(rng, poses[:1], 0.5)
+    for b, t in zip(*np.nonzero(rep1)):
+        src = np.argwhere((poses[:1] == out1[b, t]).all(-1))
+        assert src[0, 1] != t
+    same, none = M.replace_with_other_sequence(rng, poses, 0.0)
+    np.testing.assert_array_equal(same, poses)
+    assert not none.any()
+
+
+def test_keypoint_noise():
+    rng = np.random.default_rng(4)
+    p = np.zeros((1000, 21, 3), np.float32)
+    q = M.keypoint_noise(rng, p, 0.01)
+    assert abs(q.std() - 0.01) < 5e-4
+    assert not p.any()
+
+
+def test_perturb_window_padding_and_config():
+    rng = np.random.default_rng(5)
+    R = Rot.random(16 * 5, random_state=1).as_matrix().astype(np.float32).reshape(16, 5, 3, 3)
+    R0 = R.copy()
+    cfg = M.MaskConfig(mask_lower=0.5, mask_upper=0.5, joint_perturb=True)
+    x, mask = M.perturb_window(rng, R, 10, cfg)
+    np.testing.assert_array_equal(R, R0)
+    assert mask[10:].sum() == 0 and mask[:10].sum() == 5
+    assert not np.allclose(x, R)
+    x, mask = M.perturb_window(rng, R, 16, M.MaskConfig(mask=False, noise=False))
+    np.testing.assert_array_equal(x, R)
+    assert mask.sum() == 16
+    with pytest.raises(ValueError):
+        M.MaskConfig(mask_lower=0.5, mask_upper=0.2)
