@@ -30,7 +30,7 @@ LAFAN_PARENTS = (-1, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 12, 11, 14, 15, 16, 1
 
 def synthetic_lafan_store(path: Path, frames: int = 10_000, seed: int = 0) -> Path:
     """Write a LAFAN-sized synthetic store (smooth random rotations) with the store writer."""
-    from posebert_jax.representations import rotvec_to_rotmat_np
+    from posebert_jax.np_rotations import rotvec_to_rotmat
     from posebert_jax.skeleton import Skeleton
     from posebert_jax.store import write_store
 
@@ -52,7 +52,7 @@ def synthetic_lafan_store(path: Path, frames: int = 10_000, seed: int = 0) -> Pa
         rv = 0.5 * np.sin(rng.uniform(0.02, 0.2, (1, 22, 3)) * t + rng.normal(size=(1, 22, 3)))
         tr = np.cumsum(rng.normal(0, 0.01, (n, 3)), 0)
         return dict(name=f"synthetic{k}", split="train", clip=f"synthetic{k}.bvh",
-                    rotmats=rotvec_to_rotmat_np(rv), root_translation=tr)
+                    rotmats=rotvec_to_rotmat(rv), root_translation=tr)
 
     n0 = int(frames * 0.65)
     return write_store(path, name="synthetic_lafan", skeleton=sk, fps=30,

@@ -8,7 +8,7 @@ default.
 
 Motion convention (the store's): local rotations ``rotmats`` (..., T, J, 3, 3), root translation
 ``root`` (..., T, 3) in metres, and forward kinematics puts the root joint at
-``offsets[0] + root`` (``representations.forward_kinematics_np``). Transforms that move the body
+``offsets[0] + root`` (``np_rotations.forward_kinematics``). Transforms that move the body
 as a whole (yaw, mirror, camera placement) therefore act on the root *joint position*
 ``offsets[0] + root`` and change the root's rotation only; all other local rotations are
 untouched (yaw, camera) or reflected (mirror).
@@ -41,8 +41,8 @@ from typing import Sequence
 
 import numpy as np
 
-from posebert_jax.representations import (DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE, axis_angle_rotmat_np,
-                                          slerp_rotmat_np)
+from posebert_jax.np_rotations import axis_angle_rotmat, slerp_rotmat
+from posebert_jax.representations import DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE
 
 __all__ = ["AugmentConfig", "AXES", "mirror_pairs", "MirrorSpec", "mirror", "yaw_rotate",
            "random_yaw", "time_warp", "warp_indices", "interpolate_frames", "time_reverse", "camera_rotation", "place_in_camera",
@@ -120,7 +120,7 @@ def yaw_rotate(rotmats: np.ndarray, root: np.ndarray, root_offset: np.ndarray, a
     """Rotate a window (..., T, J, 3, 3) / (..., T, 3) by ``angle`` (...) rad about the vertical
     axis through its first frame's root joint (so the window stays where it was)."""
     up = AXES[up_axis]
-    Q = axis_angle_rotmat_np(np.asarray(angle, np.float32), up)
+    Q = axis_angle_rotmat(np.asarray(angle, np.float32), up)
     pivot = np.asarray(root, np.float32)[..., 0, :] + np.asarray(root_offset, np.float32)
     pivot = pivot.copy()
     pivot[..., up] = 0.0  # a vertical axis: only the horizontal position of the pivot matters
@@ -279,7 +279,7 @@ def interpolate_frames(R0: np.ndarray, R1: np.ndarray, root0: np.ndarray, root1:
     w = np.asarray(w, np.float32)
     if not np.any(w):
         return np.asarray(R0, np.float32), np.asarray(root0, np.float32)
-    R = slerp_rotmat_np(R0, R1, np.broadcast_to(w[..., None], np.shape(R0)[:-2]))
+    R = slerp_rotmat(R0, R1, np.broadcast_to(w[..., None], np.shape(R0)[:-2]))
     t = root0 + w[..., None] * (np.asarray(root1) - root0)
     return R.astype(np.float32), t.astype(np.float32)
 

@@ -21,11 +21,11 @@ import scipy.ndimage
 import scipy.signal
 from scipy.spatial.transform import Rotation
 
+from posebert_jax.np_rotations import rotmat_to_sixd, sixd_to_rotmat
+
 __all__ = [
     "nearest_visible_index",
     "fill_nearest",
-    "sixd_to_rotmat",
-    "rotmat_to_sixd",
     "savgol_baseline",
     "median_filter_baseline",
     "hold_last",
@@ -33,31 +33,6 @@ __all__ = [
     "no_velocity_baseline",
     "velocity_baseline",
 ]
-
-
-# --------------------------------------------------------------------------- 6D <-> rotmat (np)
-
-
-def rotmat_to_sixd(rotmats) -> np.ndarray:
-    """``(..., 3, 3) -> (..., 6)``: the first two columns, row-major (``R[..., :, :2]``)."""
-    r = np.asarray(rotmats)
-    return r[..., :, :2].reshape(r.shape[:-2] + (6,))
-
-
-def sixd_to_rotmat(x, eps: float = 1e-12) -> np.ndarray:
-    """``(..., 6) -> (..., 3, 3)`` by Gram-Schmidt (NumPy twin of ``rotations.sixd_to_rotmat``).
-
-    Reshape to two columns ``(..., 3, 2)``; normalise column 0; remove its component from
-    column 1 and normalise; column 2 = col0 x col1. ``eps`` guards zero-norm columns.
-    """
-    x = np.asarray(x)
-    cols = x.reshape(x.shape[:-1] + (3, 2))
-    a, b = cols[..., 0], cols[..., 1]
-    c0 = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), eps)
-    b = b - (c0 * b).sum(-1, keepdims=True) * c0
-    c1 = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), eps)
-    c2 = np.cross(c0, c1)
-    return np.stack([c0, c1, c2], axis=-1)
 
 
 # --------------------------------------------------------------------------- masks and filling

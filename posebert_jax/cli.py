@@ -70,6 +70,20 @@ def cmd_info(args) -> int:
     return 0
 
 
+def cmd_evaluate(args) -> int:
+    import json
+
+    from posebert_jax.evaluate import evaluate_workdir, format_table
+    res = evaluate_workdir(args.workdir, store=args.store, splits=tuple(args.splits),
+                           best=not args.last)
+    print(format_table(res))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from posebert_jax.demo import run_demo
     report = run_demo(out=args.out, data_dir=args.data_dir, cache_dir=args.cache_dir,
@@ -111,6 +125,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
+    p = sub.add_parser("evaluate", help="score a trained work dir: denoise / fill on whole sequences",
+                       description="Denoising (0.05 rad) and filling (30%% dropped frames) on every "
+                                   "sequence of the given splits; MPJPE in mm of the input, a "
+                                   "Savitzky-Golay baseline and PoseBERT.")
+    p.add_argument("--workdir", required=True)
+    p.add_argument("--store", default=None, help="store to evaluate on (default: the run's)")
+    p.add_argument("--splits", nargs="+", default=["test"], help="default: %(default)s")
+    p.add_argument("--last", action="store_true", help="use the last checkpoint, not best/")
+    p.add_argument("--json", default=None, help="also write the results to this JSON file")
+    p.set_defaults(func=cmd_evaluate)
+
     p = sub.add_parser("info", help="print a config's model and parameter count")
     _add_config_args(p)
     p.add_argument("--json", action="store_true", help="also print the resolved config")
@@ -129,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     if not args.verbose:  # Orbax logs every save/restore through absl at INFO
         logging.getLogger("absl").setLevel(logging.WARNING)
+        logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

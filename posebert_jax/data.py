@@ -54,6 +54,7 @@ import numpy as np
 
 from posebert_jax import augment as aug_lib
 from posebert_jax import masking as mask_lib
+from posebert_jax import np_rotations as npr
 from posebert_jax import representations as rep
 from posebert_jax.augment import AugmentConfig, MirrorSpec
 from posebert_jax.masking import MaskConfig
@@ -368,8 +369,8 @@ class InputEncoder:
             self.canonical = canonical or rep.canonical_spec(skeleton.names)
 
     def positions(self, rotmats, root) -> np.ndarray:
-        return rep.forward_kinematics_np(np.asarray(rotmats, np.float32), self.offsets,
-                                         self.parents, np.asarray(root, np.float32))[1]
+        return npr.forward_kinematics(np.asarray(rotmats, np.float32), self.offsets,
+                                      self.parents, np.asarray(root, np.float32))[1]
 
     def __call__(self, rotmats, root, *, rng: np.random.Generator | None = None,
                  keypoint_noise: float = 0.0) -> np.ndarray:
@@ -411,12 +412,12 @@ class BatchTransform:
     def clean(self, b: dict) -> tuple[np.ndarray, np.ndarray]:
         """The augmented clean motion (targets) of a batch: (rotmats (B,T,J,3,3), root (B,T,3))."""
         off = self.encoder.offsets[0]
-        R = rep.sixd_to_rotmat_np(b["rot6d_0"])
+        R = npr.sixd_to_rotmat(b["rot6d_0"])
         w = b["w"]
         moving = w > 0  # frames between two source frames (time-warped windows only)
         if moving.any():
-            R1 = rep.sixd_to_rotmat_np(b["rot6d_1"][moving])
-            R[moving] = rep.slerp_rotmat_np(R[moving], R1, np.broadcast_to(
+            R1 = npr.sixd_to_rotmat(b["rot6d_1"][moving])
+            R[moving] = npr.slerp_rotmat(R[moving], R1, np.broadcast_to(
                 w[moving][:, None], R1.shape[:-2]))
         tr = b["root"]
         flip = b["mirror"] > 0
@@ -570,7 +571,7 @@ def make_eval_windows(store, split: str | Sequence[str], T: int, stride: int | N
         seq_of.append(np.full(len(st), i))
         start_of.append(st)
     frames = np.concatenate(frames)
-    rot = rep.sixd_to_rotmat_np(np.asarray(store.rotations[frames.reshape(-1)], np.float32))
+    rot = npr.sixd_to_rotmat(np.asarray(store.rotations[frames.reshape(-1)], np.float32))
     rot = rot.reshape(*frames.shape, *rot.shape[1:]).astype(np.float32)
     root = np.asarray(store.root_translation[frames.reshape(-1)], np.float32).reshape(*frames.shape, 3)
     out = {}

@@ -20,7 +20,7 @@ import dataclasses
 
 import numpy as np
 
-from posebert_jax.representations import rotvec_to_rotmat_np
+from posebert_jax.np_rotations import rotvec_to_rotmat
 
 __all__ = ["MaskConfig", "sample_mask", "rotation_noise", "perturb_random_joints",
            "replace_with_other_sequence", "keypoint_noise", "perturb_window",
@@ -44,6 +44,8 @@ class MaskConfig:
     block_max: int = 8
     noise: bool = True
     noise_std: float = 0.05          # rad, Gaussian rotation vector per joint and frame
+    noise_prob: float = 1.0          # probability that a window gets the noise at all (else clean:
+                                     # teaches the model to leave clean visible frames alone)
     random_pose: bool = True
     random_pose_fraction: float = 0.1  # probability that a frame shows another sequence's pose
     joint_perturb: bool = False
@@ -59,7 +61,7 @@ class MaskConfig:
         if not 1 <= self.block_min <= self.block_max:
             raise ValueError(f"MaskConfig: need 1 <= block_min <= block_max, got "
                              f"{self.block_min}, {self.block_max}")
-        for f in ("random_pose_fraction", "joint_perturb_fraction"):
+        for f in ("random_pose_fraction", "joint_perturb_fraction", "noise_prob"):
             if not 0.0 <= getattr(self, f) <= 1.0:
                 raise ValueError(f"MaskConfig.{f} must be in [0, 1], got {getattr(self, f)}")
         for f in ("noise_std", "joint_perturb_std", "keypoint_noise_std"):
@@ -130,7 +132,7 @@ def sample_joint_perturbation(rng: np.random.Generator, shape: tuple[int, ...], 
 
 def apply_rotation_noise(rotmats: np.ndarray, eps: np.ndarray) -> np.ndarray:
     """``R @ exp(eps)``: rotmats (..., 3, 3), axis-angle eps (..., 3) -> a new float32 array."""
-    return np.asarray(rotmats, np.float32) @ rotvec_to_rotmat_np(np.asarray(eps, np.float32))
+    return np.asarray(rotmats, np.float32) @ rotvec_to_rotmat(np.asarray(eps, np.float32))
 
 
 def rotation_noise(rng: np.random.Generator, rotmats: np.ndarray, std: float) -> np.ndarray:
@@ -202,7 +204,7 @@ def sample_window_perturbation(rng: np.random.Generator, T: int, J: int, num_val
     (`apply_rotation_noise`); `perturb_window` does both for one window.
     """
     eps = np.zeros((T, J, 3), np.float32)
-    if cfg.noise and cfg.noise_std > 0:
+    if cfg.noise and cfg.noise_std > 0 and (cfg.noise_prob >= 1.0 or rng.random() < cfg.noise_prob):
         eps += sample_rotation_noise(rng, (T, J), cfg.noise_std)
     if cfg.joint_perturb and cfg.joint_perturb_fraction > 0 and cfg.joint_perturb_std > 0:
         eps += sample_joint_perturbation(rng, (T, J), cfg.joint_perturb_fraction,

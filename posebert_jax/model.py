@@ -85,6 +85,7 @@ __all__ = [
 _FILE = "posebert_jax/model.py"
 _POS_ENCODINGS = ("learned", "sine")
 _INIT_FROM = ("mean", "input")
+_INIT_FILLS = ("nearest", "linear")
 _DTYPES = ("float32", "bfloat16", "float16")
 # PyTorch's nn.LayerNorm default, so imported official weights behave identically.
 _LN_EPS = 1e-5
@@ -118,6 +119,9 @@ class PoseBERTConfig:
     init_from: "mean" (paper: start from the mean pose) or "input" (start from the input's own
         6D, inputs[..., :J*6], masked frames filled from the nearest visible frame; requires a
         rotation input whose first J*6 entries are the same joints' 6D).
+    init_fill: with init_from="input", how masked frames get their starting pose: "nearest"
+        visible frame, or "linear" interpolation of the 6D between the previous and next
+        visible frames (the nearest one beyond the ends).
     predict_translation: also regress (x2d, y2d, nearness) of the root, own regressor.
     mean_pose: (J*6,) 6D starting pose; None -> identity rotation per joint.
     mean_transl: (3,) starting (x2d, y2d, nearness); None -> zeros (image centre, z = 1).
@@ -139,6 +143,7 @@ class PoseBERTConfig:
     regressor_iters: int = 1
     regressor_at_end: bool = False
     init_from: str = "mean"
+    init_fill: str = "nearest"
     predict_translation: bool = False
     mean_pose: tuple[float, ...] | None = None
     mean_transl: tuple[float, ...] | None = None
@@ -164,6 +169,8 @@ class PoseBERTConfig:
             bad(f"pos_encoding='sine' needs an even dim, got {self.dim}")
         if self.init_from not in _INIT_FROM:
             bad(f"init_from must be one of {_INIT_FROM}, got {self.init_from!r}")
+        if self.init_fill not in _INIT_FILLS:
+            bad(f"init_fill must be one of {_INIT_FILLS}, got {self.init_fill!r}")
         if self.init_from == "input" and self.input_dim < 6 * self.num_joints:
             bad(f"init_from='input' starts from inputs[..., :6*num_joints] (a rotation input), "
                 f"but input_dim={self.input_dim} < 6*num_joints={6 * self.num_joints}")
@@ -263,6 +270,26 @@ def fill_nearest_visible(values, visible, fallback):
     dist = jnp.where(visible[:, None, :], dist[None], T + 1)           # (B, T, T)
     src = jnp.argmin(dist, axis=-1)                                    # first minimum = earlier
     filled = jnp.take_along_axis(values, src[..., None], axis=1)       # (B, T, C)
+    any_vis = jnp.any(visible, axis=1)[:, None, None]
+    return jnp.where(any_vis, filled, jnp.asarray(fallback, values.dtype))
+
+
+def fill_linear_visible(values, visible, fallback):
+    """Like `fill_nearest_visible`, but a masked frame between two visible frames p < t < n gets
+    the linear interpolation values[p] + (t - p) / (n - p) * (values[n] - values[p]); before the
+    first / after the last visible frame it copies that frame. Vectorised with cumulative max/min.
+    """
+    T = values.shape[1]
+    t = jnp.arange(T)
+    prev = jax.lax.cummax(jnp.where(visible, t, -1), axis=1)                       # (B, T)
+    nxt = jax.lax.cummin(jnp.where(visible, t, T), axis=1, reverse=True)           # (B, T)
+    has_prev, has_next = prev >= 0, nxt < T
+    p = jnp.where(has_prev, prev, jnp.where(has_next, nxt, 0))
+    n = jnp.where(has_next, nxt, p)
+    vp = jnp.take_along_axis(values, p[..., None], axis=1)
+    vn = jnp.take_along_axis(values, n[..., None], axis=1)
+    w = jnp.where(n > p, (t - p) / jnp.maximum(n - p, 1), 0.0)[..., None].astype(values.dtype)
+    filled = vp + w * (vn - vp)
     any_vis = jnp.any(visible, axis=1)[:, None, None]
     return jnp.where(any_vis, filled, jnp.asarray(fallback, values.dtype))
 
@@ -457,8 +484,8 @@ class PoseBERT(nnx.Module):
         B, T, _ = inputs.shape
         if cfg.init_from == "mean":
             return jnp.broadcast_to(jnp.asarray(mean), (B, T, cfg.output_dim))
-        return fill_nearest_visible(inputs[..., :cfg.output_dim].astype(jnp.float32),
-                                    visible, mean)
+        fill = fill_linear_visible if cfg.init_fill == "linear" else fill_nearest_visible
+        return fill(inputs[..., :cfg.output_dim].astype(jnp.float32), visible, mean)
 
     # -- forward --------------------------------------------------------------------------------
     def __call__(self, inputs, mask, *, dropout_key=None):

@@ -35,6 +35,7 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
+from posebert_jax.np_rotations import rotmat_to_sixd, sixd_to_rotmat
 from posebert_jax.skeleton import Skeleton
 
 __all__ = ["FORMAT_VERSION", "StoreError", "SequenceInfo", "MotionStore", "write_store",
@@ -82,51 +83,15 @@ class SequenceInfo:
 
 
 # --------------------------------------------------------------------------------------------
-# small numpy maths (kept local so the store depends on nothing but numpy)
-
-def _rotmat_to_sixd(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 6): first two columns, row-major (== rotations.rotmat_to_sixd)."""
-    return R[..., :, :2].reshape(*R.shape[:-2], 6)
-
-
-def _sixd_to_rotmat(x: np.ndarray) -> np.ndarray:
-    """(..., 6) -> (..., 3, 3): Gram-Schmidt on the two stored columns (== rotations.sixd_to_rotmat)."""
-    x = np.asarray(x, dtype=np.float64).reshape(*np.shape(x)[:-1], 3, 2)
-    a, b = x[..., 0], x[..., 1]
-    c0 = a / np.linalg.norm(a, axis=-1, keepdims=True)
-    b = b - np.sum(c0 * b, axis=-1, keepdims=True) * c0
-    c1 = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    c2 = np.cross(c0, c1)
-    return np.stack([c0, c1, c2], axis=-1)
-
-
-def _numpy_fk(rotmats: np.ndarray, offsets: np.ndarray, parents: tuple[int, ...],
-              root_translation: np.ndarray) -> np.ndarray:
-    """Joint positions (N, J, 3) from local rotmats (N, J, 3, 3); fallback when kinematics is absent.
-
-    Same convention as ``kinematics.forward_kinematics``: root at offsets[0] + root_translation,
-    child = parent_pos + parent_global_R @ offsets[child]. Loops over joints, vectorised over frames.
-    """
-    rotmats = np.asarray(rotmats, dtype=np.float64)
-    offsets = np.asarray(offsets, dtype=np.float64)
-    g = [None] * len(parents)
-    p = [None] * len(parents)
-    for j, par in enumerate(parents):
-        if par < 0:
-            g[j] = rotmats[:, j]
-            p[j] = offsets[j][None] + np.asarray(root_translation, np.float64)
-        else:
-            g[j] = g[par] @ rotmats[:, j]
-            p[j] = p[par] + np.einsum("nab,b->na", g[par], offsets[j])
-    return np.stack(p, axis=1)
-
+# forward kinematics
 
 def _fk_positions(rotmats: np.ndarray, skeleton: Skeleton, root_translation: np.ndarray) -> np.ndarray:
-    """Positions (N, J, 3) float32 via ``kinematics.forward_kinematics`` (numpy fallback), chunked."""
-    try:  # the shared FK, so stored positions follow exactly the project's convention
-        from posebert_jax.kinematics import forward_kinematics
-    except ImportError:  # pragma: no cover - only while kinematics.py does not exist yet
-        forward_kinematics = None
+    """Positions (N, J, 3) float32 via ``kinematics.forward_kinematics``, chunked.
+
+    The shared FK, so stored positions follow exactly the project's convention. Imported here, not
+    at module level: kinematics imports JAX, and readers of a store (grain workers) must not.
+    """
+    from posebert_jax.kinematics import forward_kinematics
     n = rotmats.shape[0]
     out = np.empty((n, skeleton.num_joints, 3), np.float32)
     offsets = np.asarray(skeleton.offsets, np.float32)
@@ -134,9 +99,6 @@ def _fk_positions(rotmats: np.ndarray, skeleton: Skeleton, root_translation: np.
         r = rotmats[s:s + _FK_CHUNK]
         t = root_translation[s:s + _FK_CHUNK]
         m = r.shape[0]
-        if forward_kinematics is None:
-            out[s:s + m] = _numpy_fk(r, offsets, skeleton.parents, t)
-            continue
         # pad to a power of two (<= _FK_CHUNK): a handful of shapes per skeleton, so a jitted
         # FK compiles a few times per store, not once per sequence length
         size = min(_FK_CHUNK, 1 << max(6, (m - 1).bit_length()))
@@ -282,7 +244,7 @@ def write_store(path: str | os.PathLike, *, name: str, skeleton: Skeleton, fps: 
             if not (np.isfinite(R).all() and np.isfinite(t).all()):
                 raise ValueError(f"{where}: contains NaN or inf values")
             pos = _fk_positions(R, skeleton, t)
-            rot_w.append(_rotmat_to_sixd(R))
+            rot_w.append(rotmat_to_sixd(R))
             tr_w.append(t)
             pos_w.append(pos)
             meta = {key: v for key, v in seq.items() if key not in _RESERVED_SEQ_KEYS}
@@ -485,7 +447,8 @@ class MotionStore:
 
     def sequence_rotmats(self, i: int) -> np.ndarray:
         """(N, J, 3, 3) float32 local rotation matrices of sequence i (Gram-Schmidt of the 6D)."""
-        return _sixd_to_rotmat(self.rotations[self.sequence_slice(i)]).astype(np.float32)
+        six = np.asarray(self.rotations[self.sequence_slice(i)], np.float64)
+        return sixd_to_rotmat(six).astype(np.float32)
 
     def sequence_root_translation(self, i: int) -> np.ndarray:
         """(N, 3) float32 root translation of sequence i, metres (memmap view)."""

@@ -305,3 +305,21 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
                   ms_per_step=1000 * seconds / max(state.step - start_step, 1), stopped=stopped)
     ckpt.close()
     return result
+
+
+def load_trained(workdir: str | Path, *, best: bool = True) -> tuple[Trainer, Any, Config]:
+    """(trainer, params, config) of a finished or running work dir (best/ by default)."""
+    from posebert_jax.config import load_config
+    workdir = Path(workdir)
+    if not (workdir / "config.json").exists():
+        raise FileNotFoundError(f"{workdir}: no config.json; is this a posebert-jax work dir?")
+    cfg = load_config(str(workdir / "config.json"))
+    trainer = Trainer(cfg, cfg.model)
+    ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best)
+    use_best = best and ckpt.best_step() is not None
+    if not use_best and ckpt.latest_step() is None:
+        raise CheckpointError(f"{workdir}: no checkpoint saved yet")
+    like = trainer.checkpoint_tree(trainer.init_state())
+    _, tree, _, _ = ckpt.restore(like, best=use_best, config=to_dict(cfg))
+    ckpt.close()
+    return trainer, tree["params"], cfg

@@ -82,18 +82,6 @@ def test_fill_nearest_batched_axis_and_errors():
         B.fill_nearest(x[0], np.ones(5))
 
 
-# ----------------------------------------------------------------------------- 6D helpers
-
-
-def test_sixd_roundtrip_and_gram_schmidt_reference():
-    r = Rotation.random(5, random_state=2).as_matrix()
-    six = B.rotmat_to_sixd(r)
-    np.testing.assert_array_equal(six[:, :2], r[:, 0, :2])  # layout R[..., :, :2] flattened
-    np.testing.assert_allclose(B.sixd_to_rotmat(six), r, atol=1e-12)
-    noisy = six + 0.2 * np.random.default_rng(3).normal(size=six.shape)
-    np.testing.assert_allclose(B.sixd_to_rotmat(noisy), _qr_orthonormalise(noisy), atol=1e-12)
-
-
 # ----------------------------------------------------------------------------- Savitzky-Golay
 
 

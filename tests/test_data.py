@@ -8,6 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation as Rot
 
 from posebert_jax import data as D
+from posebert_jax import np_rotations as npr
 from posebert_jax import representations as rep
 from posebert_jax.augment import AugmentConfig
 from posebert_jax.masking import MaskConfig
@@ -49,8 +50,8 @@ def fake_store(lengths=(60, 40, 10), splits=("train", "train", "train"), seed=0)
         start += n
     R = np.concatenate([s["rotmats"] for s in seqs])
     tr = np.concatenate([s["root_translation"] for s in seqs])
-    pos = rep.forward_kinematics_np(R, OFFSETS, PARENTS, tr)[1]
-    return SimpleNamespace(rotations=rep.rotmat_to_sixd_np(R), root_translation=tr, positions=pos,
+    pos = npr.forward_kinematics(R, OFFSETS, PARENTS, tr)[1]
+    return SimpleNamespace(rotations=npr.rotmat_to_sixd(R), root_translation=tr, positions=pos,
                            sequences=infos, skeleton=sk, manifest={"fps": 30.0}, path=None,
                            rotmats=R)
 
@@ -156,7 +157,7 @@ def test_perturbations_leave_targets_untouched(store):
     assert (b["mask"] == 0).any()
     assert np.abs(b["inputs"][vis] - clean[vis]).mean() > 0.01  # ... inputs are perturbed
     # the store itself is untouched
-    np.testing.assert_array_equal(store.rotations, rep.rotmat_to_sixd_np(store.rotmats))
+    np.testing.assert_array_equal(store.rotations, npr.rotmat_to_sixd(store.rotmats))
 
 
 def test_augmentations_keep_valid_motion(store):
@@ -167,7 +168,7 @@ def test_augmentations_keep_valid_motion(store):
         R = x["target_rotmats"]
         np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
         # bone lengths of the FK positions stay the skeleton's (rigid body, valid motion)
-        p = rep.forward_kinematics_np(R, OFFSETS, PARENTS, x["target_root"])[1]
+        p = npr.forward_kinematics(R, OFFSETS, PARENTS, x["target_root"])[1]
         L = np.linalg.norm(p[..., 1:, :] - p[..., [max(q, 0) for q in PARENTS[1:]], :], axis=-1)
         np.testing.assert_allclose(L, np.broadcast_to(np.linalg.norm(OFFSETS[1:], axis=-1),
                                                       L.shape), atol=1e-5)

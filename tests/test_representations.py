@@ -1,9 +1,9 @@
-"""Representations and NumPy rotation helpers, against SciPy and hand-built references."""
+"""Representations, against SciPy and hand-built references (rotation maths: test_np_rotations)."""
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as Rot
-from scipy.spatial.transform import Slerp
 
+from posebert_jax import np_rotations as npr
 from posebert_jax import representations as rep
 from posebert_jax.skeleton import MANO_KEYPOINT_NAMES, SMPL_JOINT_NAMES
 
@@ -12,21 +12,7 @@ def rand_rot(n, seed=0):
     return Rot.random(n, random_state=seed).as_matrix()
 
 
-# ------------------------------------------------------------------------- rotation helpers
-def test_sixd_layout_and_round_trip():
-    R = rand_rot(50).astype(np.float32).reshape(5, 10, 3, 3)
-    x = rep.rotmat_to_sixd_np(R)
-    # official layout: first two columns, row-major -> (R00, R01, R10, R11, R20, R21)
-    np.testing.assert_array_equal(x[0, 0], [R[0, 0, 0, 0], R[0, 0, 0, 1], R[0, 0, 1, 0],
-                                            R[0, 0, 1, 1], R[0, 0, 2, 0], R[0, 0, 2, 1]])
-    np.testing.assert_allclose(rep.sixd_to_rotmat_np(x), R, atol=1e-6)
-    # Gram-Schmidt of arbitrary 6 numbers is a rotation
-    y = rep.sixd_to_rotmat_np(np.random.default_rng(0).normal(size=(20, 6)))
-    np.testing.assert_allclose(y @ np.swapaxes(y, -1, -2), np.broadcast_to(np.eye(3), y.shape),
-                               atol=1e-6)
-    np.testing.assert_allclose(np.linalg.det(y), 1.0, atol=1e-6)
-
-
+# ------------------------------------------------------------------------------- rotations
 def test_rotations_input_round_trip():
     R = rand_rot(2 * 4 * 24, 1).astype(np.float32).reshape(2, 4, 24, 3, 3)
     x = rep.rotations_to_input(R)
@@ -34,73 +20,6 @@ def test_rotations_input_round_trip():
     np.testing.assert_allclose(rep.input_to_rotmats(x), R, atol=1e-6)
     with pytest.raises(ValueError):
         rep.rotations_to_input(np.zeros((4, 3)))
-
-
-def test_rotvec_and_quat_against_scipy():
-    rng = np.random.default_rng(0)
-    for scale in (3.0, 1e-5, 0.0):
-        v = rng.normal(size=(200, 3)) * scale
-        np.testing.assert_allclose(rep.rotvec_to_rotmat_np(v), Rot.from_rotvec(v).as_matrix(),
-                                   atol=1e-12)
-    R = rand_rot(300, 2)
-    # include the 180-degree cases, where naive formulas break
-    R = np.concatenate([R, Rot.from_rotvec(np.pi * np.array(
-        [[1, 0, 0], [0, 1, 0], [0, 0, 1], [0.6, 0.8, 0]])).as_matrix()])
-    q = rep.rotmat_to_quat_np(R)
-    ref = Rot.from_matrix(R).as_quat()
-    ref = np.where(ref[:, 3:] < 0, -ref, ref)
-    same = np.minimum(np.abs(q - ref).max(-1), np.abs(q + ref).max(-1))  # w = 0: both signs
-    assert same.max() < 1e-9
-    np.testing.assert_allclose(rep.quat_to_rotmat_np(q), R, atol=1e-9)
-    for axis in range(3):
-        e = np.zeros(3)
-        e[axis] = 0.7
-        np.testing.assert_allclose(rep.axis_angle_rotmat_np(np.array(0.7), axis),
-                                   Rot.from_rotvec(e).as_matrix(), atol=1e-6)
-
-
-def test_slerp_against_scipy_including_far_pairs():
-    rng = np.random.default_rng(3)
-    R0 = Rot.random(400, random_state=4)
-    # near pairs (like consecutive frames) and arbitrary pairs (up to ~180 degrees)
-    R1 = Rot.concatenate([R0[:200] * Rot.from_rotvec(rng.normal(size=(200, 3)) * 0.1),
-                          Rot.random(200, random_state=5)])
-    t = rng.random(400)
-    out = rep.slerp_rotmat_np(R0.as_matrix(), R1.as_matrix(), t)
-    ref = np.stack([Slerp([0, 1], Rot.concatenate([R0[i], R1[i]]))(t[i]).as_matrix()
-                    for i in range(400)])
-    np.testing.assert_allclose(out, ref, atol=1e-9)
-    # t = 0 is exactly R0, t = 1 is R1
-    A = R0.as_matrix().astype(np.float32)
-    np.testing.assert_array_equal(rep.slerp_rotmat_np(A, R1.as_matrix(), np.zeros(400)), A)
-    np.testing.assert_allclose(rep.slerp_rotmat_np(R0.as_matrix(), R1.as_matrix(), np.ones(400)),
-                               R1.as_matrix(), atol=1e-9)
-
-
-def ref_fk(rotmats, offsets, parents, root):
-    """Per-frame reference forward kinematics (loops; independent of the module)."""
-    N, J = rotmats.shape[:2]
-    pos = np.zeros((N, J, 3))
-    for n in range(N):
-        G = [None] * J
-        for j in range(J):
-            if parents[j] < 0:
-                G[j] = rotmats[n, j]
-                pos[n, j] = offsets[j] + root[n]
-            else:
-                G[j] = G[parents[j]] @ rotmats[n, j]
-                pos[n, j] = pos[n, parents[j]] + G[parents[j]] @ offsets[j]
-    return pos
-
-
-def test_forward_kinematics_np():
-    parents = (-1, 0, 1, 0, 3, 3)
-    offsets = np.random.default_rng(0).normal(size=(6, 3))
-    R = rand_rot(7 * 6, 6).reshape(7, 6, 3, 3)
-    root = np.random.default_rng(1).normal(size=(7, 3))
-    G, p = rep.forward_kinematics_np(R, offsets, parents, root)
-    np.testing.assert_allclose(p, ref_fk(R, offsets, parents, root), atol=1e-12)
-    np.testing.assert_allclose(G[:, 2], R[:, 0] @ R[:, 1] @ R[:, 2], atol=1e-12)
 
 
 # ------------------------------------------------------------------------------- keypoints
@@ -132,7 +51,7 @@ def test_canonical_frame_spine_up_shoulders_x():
     np.testing.assert_allclose(c, np.broadcast_to(c[0], c.shape), atol=1e-5)
     # the 6D part is the rigid rotation: canonical frame of the rest body is rotated by Q
     R_rest = rep.canonical_rotation(BODY_REST, BODY_SPEC)
-    np.testing.assert_allclose(rep.sixd_to_rotmat_np(x[:, 36:]), Q @ R_rest, atol=1e-5)
+    np.testing.assert_allclose(npr.sixd_to_rotmat(x[:, 36:]), Q @ R_rest, atol=1e-5)
 
 
 def test_bone_length_normalisation_and_inverse():

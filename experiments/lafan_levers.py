@@ -1,0 +1,69 @@
+"""Study: which levers make PoseBERT generalise from minutes of LAFAN1 MoCap.
+
+    python experiments/lafan_levers.py --out runs/levers [--only NAME ...] [--steps 1200]
+
+Each variant = the `lafan` preset + overrides, trained for the same number of steps on the
+train split, early-stopped on val, then scored on the held-out test split (denoise with
+0.05 rad noise, fill 30% dropped frames; MPJPE mm). Prints a table and writes results.json.
+Finished variants are skipped on a rerun (their work dirs are reused), so the study resumes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from posebert_jax.config import apply_overrides, load_config
+from posebert_jax.evaluate import evaluate_workdir
+from posebert_jax.train import train_and_evaluate
+
+NO_RANDOM_POSES = ["mask.random_pose=False"]
+MATCHED = NO_RANDOM_POSES + ["mask.noise_prob=0.5", "mask.mask_upper=0.4"]
+LINEAR = MATCHED + ["model.init_fill='linear'"]
+
+VARIANTS: dict[str, list[str]] = {
+    "paper_mean_start": ["model.init_from='mean'"],
+    "preset": [],
+    "no_random_poses": NO_RANDOM_POSES,
+    "matched_tasks": MATCHED,
+    "linear_fill": LINEAR,
+    "linear_fill_small": LINEAR + ["model.dim=128", "model.num_heads=4", "model.head_dim=32",
+                                   "model.mlp_dim=256"],
+    "linear_fill_no_aug": LINEAR + ["augment.yaw=False", "augment.mirror=False",
+                                    "augment.time_warp=False", "augment.reverse=False"],
+}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="runs/levers")
+    p.add_argument("--only", nargs="*", default=None, choices=list(VARIANTS))
+    p.add_argument("--steps", type=int, default=1200)
+    p.add_argument("--store", default=None, help="LAFAN1 store (default: the preset's)")
+    p.add_argument("--set", dest="overrides", nargs="*", default=[], help="applied to every variant")
+    a = p.parse_args()
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results_path = out / "results.json"
+    results = json.loads(results_path.read_text()) if results_path.exists() else {}
+    for name in a.only or VARIANTS:
+        base = [f"train.steps={a.steps}", "train.eval_every=200", *a.overrides]
+        if a.store:
+            base.append(f"data.store={a.store!r}")
+        cfg = apply_overrides(load_config("lafan"), base + VARIANTS[name])
+        res = train_and_evaluate(cfg, out / name, progress=False)
+        scores = evaluate_workdir(out / name)
+        results[name] = {"overrides": VARIANTS[name], "steps": res["steps"],
+                         "best_step": res["best_step"], "ms_per_step": res["ms_per_step"],
+                         **{k: {m: v[m]["mpjpe"] for m in ("input", "savgol", "posebert")}
+                            for k, v in scores.items()}}
+        results_path.write_text(json.dumps(results, indent=2))
+        r = results[name]
+        print(f"{name:<22} denoise {r['test_denoise']['posebert']:6.1f} (SG {r['test_denoise']['savgol']:.1f})"
+              f"  fill {r['test_fill']['posebert']:6.1f} (input {r['test_fill']['input']:.1f}, "
+              f"SG {r['test_fill']['savgol']:.1f})  best step {r['best_step']}, "
+              f"{r['ms_per_step']:.0f} ms/step", flush=True)
+
+
+if __name__ == "__main__":
+    main()
