@@ -29,6 +29,11 @@ VARIANTS: dict[str, list[str]] = {
     "linear_fill": LINEAR,
     "linear_fill_small": LINEAR + ["model.dim=128", "model.num_heads=4", "model.head_dim=32",
                                    "model.mlp_dim=256"],
+    "sine_pe": LINEAR + ["model.pos_encoding='sine'"],
+    "sine_pe_no_dropout": LINEAR + ["model.pos_encoding='sine'", "model.dropout=0.0"],
+    "sine_pe_lr3e-4": LINEAR + ["model.pos_encoding='sine'", "optim.lr=3e-4"],
+    "start_filter": LINEAR + ["model.start_filter=9"],
+    "start_filter_sine": LINEAR + ["model.start_filter=9", "model.pos_encoding='sine'"],
     "linear_fill_no_aug": LINEAR + ["augment.yaw=False", "augment.mirror=False",
                                     "augment.time_warp=False", "augment.reverse=False"],
 }

@@ -122,6 +122,10 @@ class PoseBERTConfig:
     init_fill: with init_from="input", how masked frames get their starting pose: "nearest"
         visible frame, or "linear" interpolation of the 6D between the previous and next
         visible frames (the nearest one beyond the ends).
+    start_filter: K > 0 (odd) adds a learnable temporal filter of K taps over the (filled)
+        starting pose, weights = softmax of K learned logits shared by all channels, initialised
+        to ~the identity (centre weight ~0.96). It gives the model a direct, cheap path to linear
+        smoothing, which minutes of MoCap do not teach the attention layers quickly; 0 = off.
     predict_translation: also regress (x2d, y2d, nearness) of the root, own regressor.
     mean_pose: (J*6,) 6D starting pose; None -> identity rotation per joint.
     mean_transl: (3,) starting (x2d, y2d, nearness); None -> zeros (image centre, z = 1).
@@ -144,6 +148,7 @@ class PoseBERTConfig:
     regressor_at_end: bool = False
     init_from: str = "mean"
     init_fill: str = "nearest"
+    start_filter: int = 0
     predict_translation: bool = False
     mean_pose: tuple[float, ...] | None = None
     mean_transl: tuple[float, ...] | None = None
@@ -171,6 +176,9 @@ class PoseBERTConfig:
             bad(f"init_from must be one of {_INIT_FROM}, got {self.init_from!r}")
         if self.init_fill not in _INIT_FILLS:
             bad(f"init_fill must be one of {_INIT_FILLS}, got {self.init_fill!r}")
+        if not _is_int(self.start_filter) or self.start_filter < 0 or (
+                self.start_filter and self.start_filter % 2 == 0):
+            bad(f"start_filter must be 0 or an odd number of taps, got {self.start_filter!r}")
         if self.init_from == "input" and self.input_dim < 6 * self.num_joints:
             bad(f"init_from='input' starts from inputs[..., :6*num_joints] (a rotation input), "
                 f"but input_dim={self.input_dim} < 6*num_joints={6 * self.num_joints}")
@@ -272,6 +280,19 @@ def fill_nearest_visible(values, visible, fallback):
     filled = jnp.take_along_axis(values, src[..., None], axis=1)       # (B, T, C)
     any_vis = jnp.any(visible, axis=1)[:, None, None]
     return jnp.where(any_vis, filled, jnp.asarray(fallback, values.dtype))
+
+
+def temporal_filter(values, weights):
+    """(B, T, C) filtered along T by the K taps `weights` (K odd), edges padded by replication.
+
+    K is static and small, so the sum of K shifted copies is unrolled (no conv lowering needed).
+    """
+    K = weights.shape[0]
+    r = K // 2
+    padded = jnp.concatenate([jnp.repeat(values[:, :1], r, axis=1), values,
+                              jnp.repeat(values[:, -1:], r, axis=1)], axis=1)
+    T = values.shape[1]
+    return sum(weights[k] * padded[:, k:k + T] for k in range(K))
 
 
 def fill_linear_visible(values, visible, fallback):
@@ -461,6 +482,10 @@ class PoseBERT(nnx.Module):
                              for _ in range(cfg.num_regressors)])
 
         self.regressors = regressors(cfg.output_dim)
+        if cfg.start_filter:
+            k = cfg.start_filter
+            self.start_filter_logits = nnx.Param(jnp.where(jnp.arange(k) == k // 2, 4.5, 0.0)
+                                                 .astype(jnp.float32))
         if cfg.predict_translation:
             self.transl_regressors = regressors(3)
 
@@ -485,7 +510,10 @@ class PoseBERT(nnx.Module):
         if cfg.init_from == "mean":
             return jnp.broadcast_to(jnp.asarray(mean), (B, T, cfg.output_dim))
         fill = fill_linear_visible if cfg.init_fill == "linear" else fill_nearest_visible
-        return fill(inputs[..., :cfg.output_dim].astype(jnp.float32), visible, mean)
+        y = fill(inputs[..., :cfg.output_dim].astype(jnp.float32), visible, mean)
+        if cfg.start_filter:
+            y = temporal_filter(y, jax.nn.softmax(self.start_filter_logits[...]))
+        return y
 
     # -- forward --------------------------------------------------------------------------------
     def __call__(self, inputs, mask, *, dropout_key=None):

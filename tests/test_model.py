@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from posebert_jax.model import (PRESETS, PoseBERT, PoseBERTConfig, camera_inverse,
+from posebert_jax.model import (PRESETS, PoseBERT, PoseBERTConfig, camera_inverse, fill_linear_visible,
+                                temporal_filter,
                                 camera_project, count_params, fill_nearest_visible, preset,
                                 sine_positional_encoding)
 
@@ -187,9 +188,10 @@ def test_forward_matches_numpy_reference(share):
 # Masking
 # ---------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("init_from", ["mean", "input"])
-def test_masked_frame_content_never_reaches_outputs(init_from):
-    cfg = tiny(init_from=init_from, predict_translation=True)
+@pytest.mark.parametrize("init_from, extra", [
+    ("mean", {}), ("input", {}), ("input", dict(init_fill="linear", start_filter=5))])
+def test_masked_frame_content_never_reaches_outputs(init_from, extra):
+    cfg = tiny(init_from=init_from, predict_translation=True, **extra)
     model = make(cfg)
     randomise_regressor_outputs(model)
     x, m = rand_inputs(cfg)
@@ -304,6 +306,49 @@ def test_fill_nearest_visible_matches_loop_reference():
     got = np.asarray(fill_nearest_visible(v, vis, fb))
     np.testing.assert_array_equal(got[1, 3], v[1, 2])
     np.testing.assert_array_equal(got[1, 6], v[1, 4])
+
+
+def test_fill_linear_visible_matches_numpy_interp():
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(4, 12, 3)).astype(np.float32)
+    vis = rng.random((4, 12)) < 0.5
+    vis[0] = False
+    vis[1] = [0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 0, 0]
+    fb = np.array([7.0, 8.0, 9.0], np.float32)
+    got = np.asarray(fill_linear_visible(v, vis, fb))
+    t = np.arange(12)
+    for b in range(4):
+        if not vis[b].any():
+            np.testing.assert_array_equal(got[b], np.broadcast_to(fb, (12, 3)))
+            continue
+        # np.interp holds the end values constant beyond the first / last visible frame.
+        ref = np.stack([np.interp(t, t[vis[b]], v[b, vis[b], c]) for c in range(3)], -1)
+        np.testing.assert_allclose(got[b], ref, atol=1e-5)
+
+
+def test_temporal_filter_matches_numpy_convolution():
+    rng = np.random.default_rng(2)
+    v = rng.normal(size=(2, 10, 3)).astype(np.float32)
+    w = np.array([0.1, 0.2, 0.4, 0.2, 0.1], np.float32)
+    got = np.asarray(temporal_filter(jnp.asarray(v), jnp.asarray(w)))
+    padded = np.concatenate([v[:, :1].repeat(2, 1), v, v[:, -1:].repeat(2, 1)], 1)
+    ref = np.stack([[np.convolve(padded[b, :, c], w[::-1], mode="valid") for c in range(3)]
+                    for b in range(2)]).transpose(0, 2, 1)
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+
+
+def test_start_filter_starts_near_identity_and_learns():
+    cfg = tiny(init_from="input", start_filter=5)
+    model = make(cfg)
+    w = np.asarray(jax.nn.softmax(model.start_filter_logits[...]))
+    assert w.argmax() == 2 and w[2] > 0.9 and np.isclose(w.sum(), 1.0)
+    x, m = rand_inputs(cfg)
+
+    def loss(model):
+        return jnp.sum(model(x, m)["sixd"] ** 2)
+
+    grads = nnx.grad(loss)(model)
+    assert np.any(np.asarray(grads.start_filter_logits[...]) != 0)
 
 
 # ---------------------------------------------------------------------------------------------
