@@ -34,6 +34,10 @@ VARIANTS: dict[str, list[str]] = {
     "sine_pe_lr3e-4": LINEAR + ["model.pos_encoding='sine'", "optim.lr=3e-4"],
     "start_filter": LINEAR + ["model.start_filter=9"],
     "start_filter_sine": LINEAR + ["model.start_filter=9", "model.pos_encoding='sine'"],
+    "position_loss": LINEAR + ["model.start_filter=9", "train.position_weight=10.0"],
+    "position_loss_small": LINEAR + ["model.start_filter=9", "train.position_weight=10.0",
+                                     "model.dim=128", "model.num_heads=4", "model.head_dim=32",
+                                     "model.mlp_dim=256"],
     "linear_fill_no_aug": LINEAR + ["augment.yaw=False", "augment.mirror=False",
                                     "augment.time_warp=False", "augment.reverse=False"],
 }

@@ -50,6 +50,7 @@ class TrainConfig:
     seed: int = 0                   # drives init, dropout and the data order
     masked_weight: float = 1.0      # loss weight of masked frames (visible frames weigh 1)
     translation_weight: float = 1.0
+    position_weight: float = 0.0    # > 0 adds a joint-position loss (FK, metres^2); 0 = the paper
     log_every: int = 50
     eval_every: int = 250           # validation every N steps (0 = never)
     eval_split: str = "val"

@@ -31,6 +31,7 @@ from tqdm.auto import tqdm
 from posebert_jax import data as data_lib
 from posebert_jax.checkpoint import CheckpointError, RunCheckpointer
 from posebert_jax.config import Config, save_config, to_dict
+from posebert_jax.kinematics import forward_kinematics
 from posebert_jax.model import PoseBERT, PoseBERTConfig
 from posebert_jax.store import MotionStore
 
@@ -39,10 +40,15 @@ log = logging.getLogger(__name__)
 
 # ------------------------------------------------------------------------------------ loss
 def pose_loss(out: dict, batch: dict, *, masked_weight: float = 1.0,
-              translation_weight: float = 1.0) -> tuple[jax.Array, dict]:
+              translation_weight: float = 1.0, position_weight: float = 0.0,
+              joint_positions=None) -> tuple[jax.Array, dict]:
     """Paper loss: sum over frames of ||R - R_gt||^2 (+ ||gamma - gamma_gt||^2), mean over batch.
 
     Frames of padding (valid = 0) weigh nothing; masked frames weigh `masked_weight`.
+    With `position_weight` > 0, adds that times the sum over frames of sum_j ||p_j - p_j,gt||^2
+    (metres^2) of the joint positions `joint_positions(rotmats)` (forward kinematics, root at the
+    origin): the rotation loss weighs every joint alike, while MPJPE is dominated by the root and
+    the joints near it, whose rotation errors move everything below them.
     """
     valid = batch["valid"]
     w = valid * (1.0 + (masked_weight - 1.0) * (1.0 - batch["mask"]))            # (B, T)
@@ -50,6 +56,14 @@ def pose_loss(out: dict, batch: dict, *, masked_weight: float = 1.0,
     pose = jnp.mean(jnp.sum(w * sq, axis=-1))
     metrics = {"loss_pose": pose}
     total = pose
+    if position_weight:
+        if joint_positions is None:
+            raise ValueError("train.position_weight > 0 needs the skeleton for forward kinematics")
+        psq = jnp.sum((joint_positions(out["rotmats"]) - joint_positions(batch["target_rotmats"])) ** 2,
+                      axis=(-2, -1))
+        positions = jnp.mean(jnp.sum(w * psq, axis=-1))
+        metrics["loss_positions"] = positions
+        total = total + position_weight * positions
     if "transl_params" in out and "target_transl" in batch:
         tsq = jnp.sum((out["transl_params"] - batch["target_transl"]) ** 2, axis=-1)
         transl = jnp.mean(jnp.sum(w * tsq, axis=-1))
@@ -112,7 +126,7 @@ class TrainState:
 class Trainer:
     """Owns the model graph, the optimizer and the jitted pure train / eval steps."""
 
-    def __init__(self, cfg: Config, model_cfg: PoseBERTConfig):
+    def __init__(self, cfg: Config, model_cfg: PoseBERTConfig, skeleton=None):
         self.cfg = cfg
         self.model_cfg = model_cfg
         model = PoseBERT(model_cfg, rngs=nnx.Rngs(cfg.train.seed))
@@ -120,7 +134,11 @@ class Trainer:
         self.tx = make_optimizer(cfg)
         self.init_params = params
         self.base_key = jax.random.key(cfg.train.seed)
-        kw = dict(masked_weight=cfg.train.masked_weight, translation_weight=cfg.train.translation_weight)
+        kw = dict(masked_weight=cfg.train.masked_weight, translation_weight=cfg.train.translation_weight,
+                  position_weight=cfg.train.position_weight, joint_positions=None)
+        if skeleton is not None:
+            offsets = jnp.asarray(skeleton.offsets, jnp.float32).at[0].set(0.0)
+            kw["joint_positions"] = lambda r: forward_kinematics(r, offsets, skeleton.parents)[1]
         self._loss = partial(pose_loss, **kw)
         self.train_step = jax.jit(self._train_step, donate_argnums=(0, 1))
         self.eval_step = jax.jit(self._eval_step)
@@ -222,7 +240,7 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
     model_cfg = resolve_model_config(cfg, store)
     cfg = dataclasses.replace(cfg, model=model_cfg)
     cfg_dict = to_dict(cfg)
-    trainer = Trainer(cfg, model_cfg)
+    trainer = Trainer(cfg, model_cfg, store.skeleton)
     ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best)
 
     ds = data_lib.make_train_dataset(
@@ -314,7 +332,8 @@ def load_trained(workdir: str | Path, *, best: bool = True) -> tuple[Trainer, An
     if not (workdir / "config.json").exists():
         raise FileNotFoundError(f"{workdir}: no config.json; is this a posebert-jax work dir?")
     cfg = load_config(str(workdir / "config.json"))
-    trainer = Trainer(cfg, cfg.model)
+    skeleton = MotionStore.open(cfg.data.store).skeleton if cfg.train.position_weight else None
+    trainer = Trainer(cfg, cfg.model, skeleton)
     ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best)
     use_best = best and ckpt.best_step() is not None
     if not use_best and ckpt.latest_step() is None:

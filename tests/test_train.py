@@ -110,3 +110,27 @@ def test_incompatible_checkpoint_is_refused(store_path, tmp_path):
         train_and_evaluate(tiny_cfg(store_path, "train.steps=8", "train.eval_every=0", "model.dim=16",
                                     "model.num_heads=2", "model.head_dim=8"),
                            tmp_path / "run", progress=False)
+
+
+def test_position_loss_matches_numpy_forward_kinematics():
+    from motion_fixtures import TINY_SKELETON, smooth_motion
+
+    from posebert_jax.np_rotations import forward_kinematics as np_fk
+    from posebert_jax.train import forward_kinematics
+    rng = np.random.default_rng(4)
+    pred, _ = smooth_motion(rng, 6, 4)
+    gt, _ = smooth_motion(rng, 6, 4)
+    pred, gt = pred.reshape(2, 3, 4, 3, 3), gt.reshape(2, 3, 4, 3, 3)
+    ones = np.ones((2, 3), np.float32)
+    batch = {"target_rotmats": gt, "mask": ones, "valid": ones}
+    offsets = TINY_SKELETON.offsets.copy()
+    offsets[0] = 0.0
+    fk = lambda r: forward_kinematics(r, jnp.asarray(offsets, jnp.float32), TINY_SKELETON.parents)[1]
+    loss, m = pose_loss({"rotmats": pred}, batch, position_weight=10.0, joint_positions=fk)
+    p_pred = np_fk(pred.reshape(-1, 4, 3, 3), offsets, TINY_SKELETON.parents)[1]
+    p_gt = np_fk(gt.reshape(-1, 4, 3, 3), offsets, TINY_SKELETON.parents)[1]
+    expected_pos = np.sum((p_pred - p_gt) ** 2) / 2
+    np.testing.assert_allclose(float(m["loss_positions"]), expected_pos, rtol=1e-4)
+    np.testing.assert_allclose(float(loss), float(m["loss_pose"]) + 10 * expected_pos, rtol=1e-4)
+    with pytest.raises(ValueError, match="skeleton"):
+        pose_loss({"rotmats": pred}, batch, position_weight=1.0)
