@@ -84,6 +84,36 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_data(args) -> int:
+    import time
+
+    from posebert_jax import data as data_lib
+    from posebert_jax.store import MotionStore
+    cfg = _resolved_config(args)
+    store = MotionStore.open(cfg.data.store)
+    print(f"store {store.path}: {store.num_frames} frames, {store.num_joints} joints, "
+          f"{store.fps:g} fps, frames per split {dict((k, v['num_frames']) for k, v in store.manifest['splits'].items())}")
+    ds = data_lib.make_train_dataset(
+        store, cfg.data.train_split, window=cfg.data.window, batch_size=cfg.train.batch_size,
+        seed=cfg.train.seed, data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=cfg.augment,
+        num_workers=args.workers)
+    it = iter(ds)
+    for i in range(args.show):
+        batch = next(it)
+        print(f"batch {i}: " + ", ".join(f"{k} {tuple(v.shape)} {v.dtype}" for k, v in batch.items())
+              + f"; masked {1 - batch['mask'].sum() / batch['valid'].sum():.1%} of frames")
+    t0 = time.perf_counter()
+    for _ in range(args.batches):
+        next(it)
+    dt = time.perf_counter() - t0
+    print(f"{args.batches} batches of {cfg.train.batch_size} windows in {dt:.2f}s: "
+          f"{args.batches * cfg.train.batch_size / dt:,.0f} windows/s "
+          f"({args.workers} worker processes)")
+    if hasattr(it, "close"):
+        it.close()
+    return 0
+
+
 def cmd_demo(args) -> int:
     from posebert_jax.demo import run_demo
     report = run_demo(out=args.out, data_dir=args.data_dir, cache_dir=args.cache_dir,
@@ -135,6 +165,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--last", action="store_true", help="use the last checkpoint, not best/")
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("data", help="print a few training batches' shapes and the pipeline's windows/s")
+    _add_config_args(p)
+    p.add_argument("--show", type=int, default=3, help="batches to describe (default: %(default)s)")
+    p.add_argument("--batches", type=int, default=50, help="batches to time (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=0, help="grain worker processes (default: 0)")
+    p.set_defaults(func=cmd_data)
 
     p = sub.add_parser("info", help="print a config's model and parameter count")
     _add_config_args(p)

@@ -71,6 +71,9 @@ def test_cli_info_train_evaluate(tmp_path, capsys):
     assert main(["train", "--config", "tiny", "--workdir", str(tmp_path / "bad"),
                  "--set", "optim.nope=1"]) == 2
     assert "unknown config key" in capsys.readouterr().err
+    assert main(["data", "--config", "tiny", "--set", f"data.store={store!r}", "--batches", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "inputs (4, 8, 24) float32" in out and "windows/s" in out
     run = tmp_path / "run"
     assert main(["train", "--config", "tiny", "--workdir", str(run), "--no-progress", "--set",
                  f"data.store={store!r}", "train.steps=6", "train.eval_every=3"]) == 0

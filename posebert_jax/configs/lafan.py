@@ -3,7 +3,11 @@
     posebert-jax prepare lafan            # once: fetches the clips, writes the store
     posebert-jax train --config lafan --workdir runs/lafan
 
-Minutes of data, not AMASS's 40 hours: a smaller model that regresses from its (noisy) input,
+Minutes of data, not AMASS's 40 hours. What each change bought on the held-out test split
+is measured by experiments/lafan_levers.py (numbers in its docstring): regression from the
+input with linear fill of masked frames and a learnable start filter, no random-pose
+replacement, half the windows noise-free with up to 40% masked (the demo's two tasks), a
+joint-position loss next to the rotation loss, a small fast model (more steps per minute),
 every augmentation on, and early stopping on the validation split carved from test.bvh.
 """
 from posebert_jax.augment import AugmentConfig
@@ -17,11 +21,13 @@ from posebert_jax.prepare import default_data_dir
 def get_config() -> Config:
     return Config(
         name="lafan",
-        model=preset("lafan"),
+        model=preset("lafan", dim=128, num_heads=4, head_dim=32, mlp_dim=256,
+                      init_fill="linear", start_filter=9),
         data=DataConfig(store=str(default_data_dir("lafan")), train_split="train", window=16),
-        mask=MaskConfig(),
+        mask=MaskConfig(random_pose=False, noise_prob=0.5, mask_upper=0.4),
         augment=AugmentConfig(),
         optim=OptimConfig(lr=1e-3, schedule="cosine", warmup_steps=200, clip_norm=1.0),
-        train=TrainConfig(steps=6000, batch_size=32, eval_every=250, log_every=50),
+        train=TrainConfig(steps=4000, batch_size=32, eval_every=250, log_every=50,
+                          position_weight=10.0, time_limit_s=330.0),
         ckpt=CkptConfig(every=1000, keep=2),
     )
