@@ -17,29 +17,37 @@ from posebert_jax.config import apply_overrides, load_config
 from posebert_jax.evaluate import evaluate_workdir
 from posebert_jax.train import train_and_evaluate
 
-NO_RANDOM_POSES = ["mask.random_pose=False"]
+# The starting point: the paper's recipe (12.5% average block masking, 0.05 rad noise on every
+# window, 10% random poses, rotation loss only) on a D=256 model that regresses from its input
+# (DESIGN.md's measured lever), masked frames copied from the nearest visible one.
+PAPER_FROM_INPUT = ["model.dim=256", "model.num_heads=4", "model.head_dim=64", "model.mlp_dim=512",
+                    "model.init_fill='nearest'", "model.start_filter=0",
+                    "mask.random_pose=True", "mask.noise_prob=1.0", "mask.mask_upper=0.25",
+                    "train.position_weight=0.0"]
+NO_RANDOM_POSES = PAPER_FROM_INPUT + ["mask.random_pose=False"]
 MATCHED = NO_RANDOM_POSES + ["mask.noise_prob=0.5", "mask.mask_upper=0.4"]
 LINEAR = MATCHED + ["model.init_fill='linear'"]
+SMALL = ["model.dim=128", "model.num_heads=4", "model.head_dim=32", "model.mlp_dim=256"]
+FILTER = LINEAR + ["model.start_filter=9"]
 
+# Cumulative; each row adds one lever to an earlier one. The `lafan` preset is "position_loss_small".
 VARIANTS: dict[str, list[str]] = {
-    "paper_mean_start": ["model.init_from='mean'"],
-    "preset": [],
+    "paper_mean_start": PAPER_FROM_INPUT + ["model.init_from='mean'"],
+    "paper_from_input": PAPER_FROM_INPUT,
     "no_random_poses": NO_RANDOM_POSES,
     "matched_tasks": MATCHED,
     "linear_fill": LINEAR,
-    "linear_fill_small": LINEAR + ["model.dim=128", "model.num_heads=4", "model.head_dim=32",
-                                   "model.mlp_dim=256"],
+    "linear_fill_small": LINEAR + SMALL,
     "sine_pe": LINEAR + ["model.pos_encoding='sine'"],
-    "sine_pe_no_dropout": LINEAR + ["model.pos_encoding='sine'", "model.dropout=0.0"],
-    "sine_pe_lr3e-4": LINEAR + ["model.pos_encoding='sine'", "optim.lr=3e-4"],
-    "start_filter": LINEAR + ["model.start_filter=9"],
-    "start_filter_sine": LINEAR + ["model.start_filter=9", "model.pos_encoding='sine'"],
-    "position_loss": LINEAR + ["model.start_filter=9", "train.position_weight=10.0"],
-    "position_loss_small": LINEAR + ["model.start_filter=9", "train.position_weight=10.0",
-                                     "model.dim=128", "model.num_heads=4", "model.head_dim=32",
-                                     "model.mlp_dim=256"],
-    "linear_fill_no_aug": LINEAR + ["augment.yaw=False", "augment.mirror=False",
-                                    "augment.time_warp=False", "augment.reverse=False"],
+    "start_filter": FILTER,
+    "start_filter_sine": FILTER + ["model.pos_encoding='sine'"],
+    "position_loss": FILTER + ["train.position_weight=10.0"],
+    "position_loss_small": FILTER + ["train.position_weight=10.0"] + SMALL,
+    "gated_filter_small": FILTER + ["train.position_weight=10.0", "model.start_filter_gate=True"] + SMALL,
+    "noise_conditioning_small": FILTER + ["train.position_weight=10.0", "model.start_filter_gate=True",
+                                          "model.noise_conditioning=True"] + SMALL,
+    "no_augmentation": FILTER + ["train.position_weight=10.0"] + SMALL + [
+        "augment.yaw=False", "augment.mirror=False", "augment.time_warp=False", "augment.reverse=False"],
 }
 
 
@@ -56,7 +64,7 @@ def main():
     results_path = out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
     for name in a.only or VARIANTS:
-        base = [f"train.steps={a.steps}", "train.eval_every=200", *a.overrides]
+        base = [f"train.steps={a.steps}", "train.eval_every=200", "train.time_limit_s=0", *a.overrides]
         if a.store:
             base.append(f"data.store={a.store!r}")
         cfg = apply_overrides(load_config("lafan"), base + VARIANTS[name])

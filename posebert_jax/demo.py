@@ -58,7 +58,7 @@ def plot_loss_curves(runs: dict[str, list[dict]], path: Path) -> None:
                 ax.plot(s, l, style, color=color, label=f"{name} {kind}")
     ax.set_yscale("log")
     ax.set_xlabel("step")
-    ax.set_ylabel("loss (sum over frames of ||R - R_gt||^2)")
+    ax.set_ylabel("loss (rotation + weighted position terms)")
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()

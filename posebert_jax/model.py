@@ -126,6 +126,12 @@ class PoseBERTConfig:
         starting pose, weights = softmax of K learned logits shared by all channels, initialised
         to ~the identity (centre weight ~0.96). It gives the model a direct, cheap path to linear
         smoothing, which minutes of MoCap do not teach the attention layers quickly; 0 = off.
+    start_filter_gate: blend the filtered and unfiltered start per window with a learned gate
+        g = sigmoid(a * log(mean squared second difference of the start) + b), so the model
+        can smooth noisy windows and leave clean ones alone (a = 0, b = -2 at init).
+    noise_conditioning: add a learned embedding of the window's roughness (the same statistic,
+        over runs of three visible frames) to every token, so the blocks and regressors know
+        whether the visible frames are noisy or clean (cf. noise-level maps in image denoisers).
     predict_translation: also regress (x2d, y2d, nearness) of the root, own regressor.
     mean_pose: (J*6,) 6D starting pose; None -> identity rotation per joint.
     mean_transl: (3,) starting (x2d, y2d, nearness); None -> zeros (image centre, z = 1).
@@ -149,6 +155,8 @@ class PoseBERTConfig:
     init_from: str = "mean"
     init_fill: str = "nearest"
     start_filter: int = 0
+    start_filter_gate: bool = False
+    noise_conditioning: bool = False
     predict_translation: bool = False
     mean_pose: tuple[float, ...] | None = None
     mean_transl: tuple[float, ...] | None = None
@@ -233,10 +241,14 @@ PRESETS: dict[str, PoseBERTConfig] = {
     # joint rotations (root + 15) as 6D. The camera-centric variant adds the 2D keypoints:
     # input_dim=69+42=111, predict_translation=True. The paper trains hands on T=76.
     "mano": PoseBERTConfig(input_dim=21 * 3 + 6, num_joints=16),
-    # LAFAN1 BVH skeleton (22 joints), minutes of data: a smaller model that starts its
-    # regression from the (noisy) input -- the measured lever, see DESIGN.md "Measured".
-    "lafan": PoseBERTConfig(input_dim=22 * 6, num_joints=22, dim=256, depth=4, num_heads=4,
-                            head_dim=64, mlp_dim=512, dropout=0.1, init_from="input"),
+    # LAFAN1 BVH skeleton (22 joints), minutes of data: a small fast model that starts its
+    # regression from the (noisy) input, masked frames linearly interpolated, through a
+    # learnable temporal filter gated by the window's roughness, which also conditions the
+    # tokens (experiments/lafan_levers.py measures each choice).
+    "lafan": PoseBERTConfig(input_dim=22 * 6, num_joints=22, dim=128, depth=4, num_heads=4,
+                            head_dim=32, mlp_dim=256, dropout=0.1, init_from="input",
+                            init_fill="linear", start_filter=9, start_filter_gate=True,
+                            noise_conditioning=True),
     # Tests: a few thousand parameters.
     "tiny": PoseBERTConfig(input_dim=4 * 6, num_joints=4, dim=32, depth=2, num_heads=2,
                            head_dim=16, mlp_dim=64, dropout=0.1, max_len=64),
@@ -280,6 +292,21 @@ def fill_nearest_visible(values, visible, fallback):
     filled = jnp.take_along_axis(values, src[..., None], axis=1)       # (B, T, C)
     any_vis = jnp.any(visible, axis=1)[:, None, None]
     return jnp.where(any_vis, filled, jnp.asarray(fallback, values.dtype))
+
+
+def window_roughness(values, visible):
+    """(B,) log mean squared second difference over runs of three visible frames of (B, T, C).
+
+    Clean MoCap is smooth (small second differences); per-frame noise is not. Windows with no
+    such run get log(1e-8).
+    """
+    if values.shape[1] < 3:
+        return jnp.full(values.shape[:1], jnp.log(1e-8), values.dtype)
+    d2 = values[:, 2:] - 2.0 * values[:, 1:-1] + values[:, :-2]
+    vis3 = (visible[:, 2:] & visible[:, 1:-1] & visible[:, :-2]).astype(values.dtype)
+    per = jnp.mean(d2 ** 2, axis=-1)                                           # (B, T-2)
+    mean = jnp.sum(per * vis3, axis=1) / jnp.maximum(jnp.sum(vis3, axis=1), 1.0)
+    return jnp.log(mean + 1e-8)
 
 
 def temporal_filter(values, weights):
@@ -486,6 +513,10 @@ class PoseBERT(nnx.Module):
             k = cfg.start_filter
             self.start_filter_logits = nnx.Param(jnp.where(jnp.arange(k) == k // 2, 4.5, 0.0)
                                                  .astype(jnp.float32))
+            if cfg.start_filter_gate:
+                self.start_gate = nnx.Param(jnp.array([0.0, -2.0], jnp.float32))
+        if cfg.noise_conditioning:
+            self.noise_embed = _linear(1, cfg.dim, dtype=dtype, rngs=rngs)
         if cfg.predict_translation:
             self.transl_regressors = regressors(3)
 
@@ -512,7 +543,12 @@ class PoseBERT(nnx.Module):
         fill = fill_linear_visible if cfg.init_fill == "linear" else fill_nearest_visible
         y = fill(inputs[..., :cfg.output_dim].astype(jnp.float32), visible, mean)
         if cfg.start_filter:
-            y = temporal_filter(y, jax.nn.softmax(self.start_filter_logits[...]))
+            filtered = temporal_filter(y, jax.nn.softmax(self.start_filter_logits[...]))
+            if cfg.start_filter_gate:
+                a, b = self.start_gate[0], self.start_gate[1]
+                g = jax.nn.sigmoid(a * window_roughness(y, visible) + b)[:, None, None]
+                filtered = y + g * (filtered - y)
+            y = filtered
         return y
 
     # -- forward --------------------------------------------------------------------------------
@@ -535,6 +571,10 @@ class PoseBERT(nnx.Module):
         else:
             pe = jnp.asarray(sine_positional_encoding(T, cfg.dim))[None]
         x = x + pe.astype(x.dtype)
+        if cfg.noise_conditioning:
+            rough = window_roughness(inputs[..., :cfg.output_dim], visible)    # (B,)
+            # ~[-1, 1] for clean (~1e-6) to noisy (~1e-2) windows
+            x = x + self.noise_embed(((rough + 9.0) / 4.0)[:, None, None].astype(x.dtype))
 
         y = self._initial_pose(inputs, visible)
         with_t = cfg.predict_translation

@@ -9,7 +9,7 @@ import pytest
 from flax import nnx
 
 from posebert_jax.model import (PRESETS, PoseBERT, PoseBERTConfig, camera_inverse, fill_linear_visible,
-                                temporal_filter,
+                                temporal_filter, window_roughness,
                                 camera_project, count_params, fill_nearest_visible, preset,
                                 sine_positional_encoding)
 
@@ -121,6 +121,10 @@ def hand_param_count(cfg):
     total = (cfg.input_dim * D + D) + D + pe + cfg.depth * block + n_reg * reg(out)
     if cfg.predict_translation:
         total += n_reg * reg(3)
+    if cfg.start_filter:
+        total += cfg.start_filter + (2 if cfg.start_filter_gate else 0)  # taps (+ gate a, b)
+    if cfg.noise_conditioning:
+        total += 2 * D  # Linear(1, D)
     return total
 
 
@@ -189,7 +193,9 @@ def test_forward_matches_numpy_reference(share):
 # ---------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("init_from, extra", [
-    ("mean", {}), ("input", {}), ("input", dict(init_fill="linear", start_filter=5))])
+    ("mean", {}), ("input", {}), ("input", dict(init_fill="linear", start_filter=5)),
+    ("input", dict(init_fill="linear", start_filter=5, start_filter_gate=True,
+                   noise_conditioning=True))])
 def test_masked_frame_content_never_reaches_outputs(init_from, extra):
     cfg = tiny(init_from=init_from, predict_translation=True, **extra)
     model = make(cfg)
@@ -335,6 +341,21 @@ def test_temporal_filter_matches_numpy_convolution():
     ref = np.stack([[np.convolve(padded[b, :, c], w[::-1], mode="valid") for c in range(3)]
                     for b in range(2)]).transpose(0, 2, 1)
     np.testing.assert_allclose(got, ref, atol=1e-6)
+
+
+def test_window_roughness_matches_numpy_and_ignores_masked_frames():
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(2, 9, 6)).astype(np.float32)
+    vis = np.ones((2, 9), bool)
+    vis[1, 4] = False
+    got = np.asarray(window_roughness(jnp.asarray(v), jnp.asarray(vis)))
+    d2 = v[:, 2:] - 2 * v[:, 1:-1] + v[:, :-2]
+    per = (d2 ** 2).mean(-1)
+    keep = [t for t in range(7) if 4 not in (t, t + 1, t + 2)]
+    np.testing.assert_allclose(got, np.log([per[0].mean() + 1e-8, per[1, keep].mean() + 1e-8]),
+                               rtol=1e-5)
+    smooth = np.linspace(0, 1, 9, dtype=np.float32)[None, :, None].repeat(6, -1)
+    assert float(window_roughness(jnp.asarray(smooth), jnp.ones((1, 9), bool))[0]) < -15
 
 
 def test_start_filter_starts_near_identity_and_learns():

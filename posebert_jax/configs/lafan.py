@@ -21,8 +21,7 @@ from posebert_jax.prepare import default_data_dir
 def get_config() -> Config:
     return Config(
         name="lafan",
-        model=preset("lafan", dim=128, num_heads=4, head_dim=32, mlp_dim=256,
-                      init_fill="linear", start_filter=9),
+        model=preset("lafan"),
         data=DataConfig(store=str(default_data_dir("lafan")), train_split="train", window=16),
         mask=MaskConfig(random_pose=False, noise_prob=0.5, mask_upper=0.4),
         augment=AugmentConfig(),
