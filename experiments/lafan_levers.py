@@ -30,7 +30,12 @@ LINEAR = MATCHED + ["model.init_fill='linear'"]
 SMALL = ["model.dim=128", "model.num_heads=4", "model.head_dim=32", "model.mlp_dim=256"]
 FILTER = LINEAR + ["model.start_filter=9"]
 
-# Cumulative; each row adds one lever to an earlier one. The `lafan` preset is "position_loss_small".
+# The `lafan` preset's recipe.
+PRESET = FILTER + ["train.position_weight=10.0", "model.start_filter_gate=True",
+                   "model.noise_conditioning=True"] + SMALL
+
+# Cumulative; each row adds one lever to an earlier one. The `lafan` preset is
+# "noise_conditioning_small".
 VARIANTS: dict[str, list[str]] = {
     "paper_mean_start": PAPER_FROM_INPUT + ["model.init_from='mean'"],
     "paper_from_input": PAPER_FROM_INPUT,
@@ -44,10 +49,9 @@ VARIANTS: dict[str, list[str]] = {
     "position_loss": FILTER + ["train.position_weight=10.0"],
     "position_loss_small": FILTER + ["train.position_weight=10.0"] + SMALL,
     "gated_filter_small": FILTER + ["train.position_weight=10.0", "model.start_filter_gate=True"] + SMALL,
-    "noise_conditioning_small": FILTER + ["train.position_weight=10.0", "model.start_filter_gate=True",
-                                          "model.noise_conditioning=True"] + SMALL,
-    "no_augmentation": FILTER + ["train.position_weight=10.0"] + SMALL + [
-        "augment.yaw=False", "augment.mirror=False", "augment.time_warp=False", "augment.reverse=False"],
+    "noise_conditioning_small": PRESET,
+    "no_augmentation": PRESET + ["augment.yaw=False", "augment.mirror=False",
+                                 "augment.time_warp=False", "augment.reverse=False"],
 }
 
 
