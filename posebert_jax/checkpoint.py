@@ -39,9 +39,13 @@ class RunCheckpointer:
     are JSON-serialisable dicts.
     """
 
-    def __init__(self, workdir: str | Path, *, keep: int = 3, keep_best: bool = True):
+    def __init__(self, workdir: str | Path, *, keep: int = 3, keep_best: bool = True,
+                 read_only: bool = False):
         self.workdir = Path(workdir).absolute()
-        opts = dict(create=True, enable_async_checkpointing=False, cleanup_tmp_directories=True)
+        # A reader (evaluate on a running work dir) must not clean up a save in flight.
+        opts = (dict(create=False, read_only=True, enable_async_checkpointing=False,
+                     cleanup_tmp_directories=False) if read_only else
+                dict(create=True, enable_async_checkpointing=False, cleanup_tmp_directories=True))
         self._last = ocp.CheckpointManager(
             self.workdir / "checkpoints", options=ocp.CheckpointManagerOptions(max_to_keep=keep, **opts))
         self._best = None
@@ -66,7 +70,9 @@ class RunCheckpointer:
              metrics: dict | None = None, force: bool = False) -> None:
         if step in self._last.all_steps():
             return
-        self._last.save(step, args=self._args(state, data_state, config, metrics), force=force)
+        if not self._last.save(step, args=self._args(state, data_state, config, metrics), force=force):
+            raise CheckpointError(f"{self._last.directory}: Orbax refused to save step {step} "
+                                  f"(latest saved: {self._last.latest_step()})")
         self._last.wait_until_finished()
 
     def save_if_best(self, step: int, state, *, val_loss: float, data_state, config) -> bool:
@@ -96,16 +102,18 @@ class RunCheckpointer:
         try:
             m = self._best.restore(step, args=ocp.args.Composite(metrics=ocp.args.JsonRestore()))
             return float(m["metrics"]["val_loss"])
-        except Exception as e:  # a damaged best/ must not stop a run from resuming
-            log.warning("could not read %s: %s", self.workdir / "best" / str(step), e)
-            return None
+        except Exception as e:  # never let a new best silently replace (delete) a damaged one
+            raise CheckpointError(f"{self.workdir / 'best' / str(step)}: cannot read the best "
+                                  f"checkpoint's metrics ({type(e).__name__}: {e}); move it away "
+                                  f"to continue") from e
 
     def restore(self, state_like, *, step: int | None = None, best: bool = False,
                 config: dict | None = None) -> tuple[int, Any, dict, dict]:
         """Restores (step, state, data_state, saved_config) shaped like `state_like`.
 
-        `config`, when given, is compared with the saved one on the sections that define the
-        model's shapes (`model`, and `data.representation`); a mismatch is a CheckpointError.
+        `config`, when given, is compared with the saved one on every key except
+        `RESUMABLE_CHANGES` (run length, logging / eval / save intervals); a mismatch is a
+        CheckpointError listing the differences.
         """
         mngr = self._best if best else self._last
         if mngr is None:
@@ -142,15 +150,31 @@ class RunCheckpointer:
             self._best.close()
 
 
+# Keys that may change between a run and its resumption: they do not change what the saved
+# state means (how long to train, how often to log/evaluate/save, how many readers).
+RESUMABLE_CHANGES = ("name", "train.steps", "train.time_limit_s", "train.log_every",
+                     "train.eval_every", "train.early_stop_patience", "train.num_workers",
+                     "data.read_threads", "data.prefetch_batches", "ckpt.every", "ckpt.keep",
+                     "ckpt.keep_best", "ckpt.resume")
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        out.update(_flatten(v, key + ".") if isinstance(v, dict) else {key: v})
+    return out
+
+
 def _check_compatible(folder: Path, saved: dict, current: dict) -> None:
-    diffs = []
-    for key, a in (saved.get("model") or {}).items():
-        b = (current.get("model") or {}).get(key)
-        if json.dumps(a) != json.dumps(b):
-            diffs.append(f"model.{key}: checkpoint {a!r} vs now {b!r}")
-    a = (saved.get("data") or {}).get("representation")
-    b = (current.get("data") or {}).get("representation")
-    if a != b:
-        diffs.append(f"data.representation: checkpoint {a!r} vs now {b!r}")
+    a, b = _flatten(saved), _flatten(current)
+    diffs = [f"{k}: checkpoint {a.get(k)!r} vs now {b.get(k)!r}" for k in sorted(set(a) | set(b))
+             if k not in RESUMABLE_CHANGES and json.dumps(a.get(k)) != json.dumps(b.get(k))]
+    # A cosine schedule whose horizon is train.steps would bend differently after a resume.
+    if (b.get("optim.schedule") == "cosine" and not b.get("optim.decay_steps")
+            and a.get("train.steps") != b.get("train.steps")):
+        diffs.append(f"train.steps: checkpoint {a.get('train.steps')!r} vs now "
+                     f"{b.get('train.steps')!r} changes the cosine schedule (set optim.decay_steps "
+                     f"to train longer with the same schedule)")
     if diffs:
         raise CheckpointError(f"{folder}: checkpoint was made by an incompatible config: " + "; ".join(diffs))

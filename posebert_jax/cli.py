@@ -16,9 +16,10 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default="lafan",
                    help="a preset (tiny, smpl, mano, lafan), a .py file with get_config(), or a "
                         "saved config.json (default: %(default)s)")
-    p.add_argument("--set", dest="overrides", nargs="+", default=[], metavar="KEY=VALUE",
+    p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[],
+                   metavar="KEY=VALUE",
                    help="override config values, e.g. --set optim.lr=3e-4 model.depth=2 "
-                        "train.steps=200 (an unknown key is an error)")
+                        "train.steps=200 (an unknown key is an error; may be repeated)")
 
 
 def _resolved_config(args):
@@ -140,10 +141,11 @@ def build_parser() -> argparse.ArgumentParser:
                                                      "(default: <cache>/data/lafan)")
     p.add_argument("--cache-dir", default=None, help="download cache (default: "
                                                       "$POSEBERT_JAX_CACHE or ~/.cache/posebert-jax)")
-    p.add_argument("--minutes", type=float, default=None,
-                   help="training time budget per model in minutes (default: the preset's)")
-    p.add_argument("--set", dest="overrides", nargs="+", default=[], metavar="KEY=VALUE",
-                   help="config overrides applied to the lafan preset")
+    p.add_argument("--minutes", type=float, default=5.5,
+                   help="training time limit per model in minutes, two models (default: "
+                        "%(default)s; the preset's 5000 steps take about that on 2 CPU cores)")
+    p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[],
+                   metavar="KEY=VALUE", help="config overrides applied to the lafan preset")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_demo)
 
@@ -195,12 +197,26 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from posebert_jax.body_model import BodyModelFormatError
     from posebert_jax.checkpoint import CheckpointError
     from posebert_jax.config import ConfigError
+    from posebert_jax.mocap_io import MocapFormatError
+    from posebert_jax.prepare import FetchError
+    from posebert_jax.store import StoreError
+    known = (ConfigError, CheckpointError, StoreError, FetchError, MocapFormatError,
+             BodyModelFormatError, FileNotFoundError)
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, CheckpointError, FileNotFoundError, ValueError) as e:
+    except known as e:
+        if args.verbose:
+            raise
         print(f"posebert-jax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:  # likely bad input too, but keep the traceback one flag away
+        if args.verbose:
+            raise
+        print(f"posebert-jax {args.command}: error: {e} (run with -v for the traceback)",
+              file=sys.stderr)
         return 2
 
 

@@ -31,6 +31,18 @@ class ConfigError(ValueError):
     """A configuration, override or config file that cannot be used."""
 
 
+def _check_positive(section, *names):
+    for n in names:
+        if getattr(section, n) <= 0:
+            raise ValueError(f"{n} must be > 0, got {getattr(section, n)!r}")
+
+
+def _check_non_negative(section, *names):
+    for n in names:
+        if getattr(section, n) < 0:
+            raise ValueError(f"{n} must be >= 0, got {getattr(section, n)!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
     lr: float = 1e-3                # Adam learning rate (the paper's)
@@ -39,8 +51,17 @@ class OptimConfig:
     weight_decay: float = 0.0       # > 0 switches Adam to AdamW
     schedule: str = "constant"      # "constant" | "cosine" (decays to lr * final_lr_ratio)
     warmup_steps: int = 0
+    decay_steps: int = 0            # cosine horizon; 0 = train.steps
     final_lr_ratio: float = 0.05
     clip_norm: float | None = None  # global-norm gradient clipping; None = off
+
+    def __post_init__(self):
+        _check_positive(self, "lr")
+        _check_non_negative(self, "warmup_steps", "decay_steps", "weight_decay")
+        if self.schedule not in ("constant", "cosine"):
+            raise ValueError(f"optim.schedule must be 'constant' or 'cosine', got {self.schedule!r}")
+        if self.clip_norm is not None and self.clip_norm <= 0:
+            raise ValueError(f"optim.clip_norm must be > 0 or None, got {self.clip_norm}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +79,11 @@ class TrainConfig:
     time_limit_s: float = 0.0       # stop after this many seconds of training (0 = no limit)
     num_workers: int = 0            # grain worker processes for the data pipeline
 
+    def __post_init__(self):
+        _check_positive(self, "steps", "batch_size", "log_every")
+        _check_non_negative(self, "eval_every", "early_stop_patience", "time_limit_s",
+                            "num_workers", "position_weight", "translation_weight", "masked_weight")
+
 
 @dataclasses.dataclass(frozen=True)
 class CkptConfig:
@@ -65,6 +91,9 @@ class CkptConfig:
     keep: int = 3                   # keep the last k
     keep_best: bool = True          # also keep the best by validation loss in best/
     resume: bool = True             # continue from the latest checkpoint in the work dir
+
+    def __post_init__(self):
+        _check_positive(self, "every", "keep")
 
 
 @dataclasses.dataclass(frozen=True)

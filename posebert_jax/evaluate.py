@@ -7,6 +7,7 @@ Joint positions come from forward kinematics of the local rotations with the roo
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -95,11 +96,15 @@ def predict_sequence(predict_fn, inputs: np.ndarray, mask: np.ndarray, window: i
     return {k: v[w, t][:n] for k, v in out.items() if v.ndim >= 2 and v.shape[1] == window}
 
 
+@functools.lru_cache(maxsize=8)
+def _root_at_origin_fk(skeleton: Skeleton):
+    offsets = jnp.asarray(skeleton.offsets, jnp.float32).at[0].set(0.0)
+    return jax.jit(lambda r: forward_kinematics(r, offsets, skeleton.parents)[1])
+
+
 def positions_from_rotmats(rotmats: np.ndarray, skeleton: Skeleton) -> np.ndarray:
     """(N, J, 3, 3) local rotations -> (N, J, 3) joint positions with the root at the origin."""
-    offsets = jnp.asarray(skeleton.offsets, jnp.float32).at[0].set(0.0)
-    fk = jax.jit(lambda r: forward_kinematics(r, offsets, skeleton.parents)[1])
-    return np.asarray(fk(jnp.asarray(rotmats, jnp.float32)))
+    return np.asarray(_root_at_origin_fk(skeleton)(jnp.asarray(rotmats, jnp.float32)))
 
 
 def _summary(preds, gts, gt_positions, skeleton, valids=None) -> dict:

@@ -78,27 +78,25 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     if o.schedule == "cosine":
         lr = optax.warmup_cosine_decay_schedule(
             init_value=0.0 if o.warmup_steps else o.lr, peak_value=o.lr,
-            warmup_steps=o.warmup_steps, decay_steps=max(cfg.train.steps, o.warmup_steps + 1),
+            warmup_steps=o.warmup_steps,
+            decay_steps=max(o.decay_steps or cfg.train.steps, o.warmup_steps + 1),
             end_value=o.lr * o.final_lr_ratio)
     elif o.schedule == "constant":
         lr = (optax.linear_schedule(0.0, o.lr, o.warmup_steps) if o.warmup_steps else o.lr)
         if o.warmup_steps:
             lr = optax.join_schedules([lr, optax.constant_schedule(o.lr)], [o.warmup_steps])
-    else:
-        raise ValueError(f"optim.schedule must be 'constant' or 'cosine', got {o.schedule!r}")
     adam = (optax.adamw(lr, b1=o.b1, b2=o.b2, weight_decay=o.weight_decay) if o.weight_decay
             else optax.adam(lr, b1=o.b1, b2=o.b2))
     return optax.chain(optax.clip_by_global_norm(o.clip_norm), adam) if o.clip_norm else adam
 
 
 # ------------------------------------------------------------------------------ model setup
-def mean_pose_from_store(store: MotionStore, split) -> tuple[float, ...]:
-    """Mean 6D pose over a split's frames, re-orthonormalised (the regression's start)."""
+def mean_pose_from_store(store: MotionStore, data_cfg) -> tuple[float, ...]:
+    """Mean 6D pose over the training frames (split + clip filters of `data_cfg`),
+    re-orthonormalised: the regression's start (or its no-visible-frame fallback)."""
     from posebert_jax.rotations import rotmat_to_sixd, sixd_to_rotmat
-    idx = store.split_sequences(split) if isinstance(split, str) else [
-        i for s in split for i in store.split_sequences(s)]
-    if not idx:
-        raise ValueError(f"{store.path}: split {split!r} has no sequences")
+    idx = data_lib.select_sequences(store, data_cfg.train_split, clips=data_cfg.clips,
+                                    exclude_clips=data_cfg.exclude_clips)
     sums = sum(np.asarray(store.rotations[store.sequence_slice(i)], np.float64).sum(0) for i in idx)
     count = sum(store.sequences[i].length for i in idx)
     mean = np.asarray(rotmat_to_sixd(sixd_to_rotmat(jnp.asarray(sums / count, jnp.float32))))
@@ -111,7 +109,7 @@ def resolve_model_config(cfg: Config, store: MotionStore) -> PoseBERTConfig:
     input_dim = data_lib.input_dim(cfg.data, num_joints=J)
     m = dataclasses.replace(cfg.model, input_dim=input_dim, num_joints=J)
     if m.mean_pose is None:  # the start (init_from="mean") or the no-visible-frame fallback
-        m = dataclasses.replace(m, mean_pose=mean_pose_from_store(store, cfg.data.train_split))
+        m = dataclasses.replace(m, mean_pose=mean_pose_from_store(store, cfg.data))
     return m
 
 
@@ -210,6 +208,14 @@ class MetricsLog:
             self._tb.close()
 
 
+def _truncate_metrics(workdir: Path, step: int) -> None:
+    """Drops metrics logged after `step` (a resumed run logs those steps again)."""
+    rows = read_metrics(workdir)
+    if any(r["step"] > step for r in rows):
+        (workdir / "metrics.jsonl").write_text(
+            "".join(json.dumps(r) + "\n" for r in rows if r["step"] <= step))
+
+
 def read_metrics(workdir: str | Path) -> list[dict]:
     path = Path(workdir) / "metrics.jsonl"
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
@@ -218,7 +224,10 @@ def read_metrics(workdir: str | Path) -> list[dict]:
 def make_val_batches(cfg: Config, store: MotionStore, num_batches: int = 8) -> list[dict]:
     """A fixed set of perturbed validation batches (same seed every time: comparable losses)."""
     split = cfg.train.eval_split
-    if not store.split_sequences(split):
+    if split not in {s.split for s in store.sequences}:
+        log.warning("%s has no %r split: no validation, no best/ checkpoint (prepare with a "
+                    "validation fraction, or set train.eval_split / train.eval_every=0)",
+                    store.path, split)
         return []
     ds = data_lib.make_train_dataset(
         store, split, window=cfg.data.window, batch_size=cfg.train.batch_size, seed=12345,
@@ -250,11 +259,19 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
     data_iter = iter(ds)
     state = trainer.init_state()
 
-    if cfg.ckpt.resume and ckpt.latest_step() is not None:
+    run_state = {"evals_since_best": 0, "stopped": None}
+    if ckpt.latest_step() is not None or ckpt.best_step() is not None:
+        if not cfg.ckpt.resume:
+            raise CheckpointError(f"{workdir} already holds checkpoints and ckpt.resume is off: "
+                                  "choose a new work dir (nothing was changed)")
+        if ckpt.latest_step() is None:
+            raise CheckpointError(f"{workdir}/best exists without checkpoints/: not a run to resume")
         step, tree, data_state, _ = ckpt.restore(trainer.checkpoint_tree(state), config=cfg_dict)
         state = TrainState(tree["params"], tree["opt_state"], step)
-        if data_state:
-            data_iter.set_state(data_state)
+        if data_state.get("iterator"):
+            data_iter.set_state(data_state["iterator"])
+        run_state.update({k: data_state[k] for k in run_state if k in data_state})
+        _truncate_metrics(workdir, step)
         log.info("resumed %s at step %d", workdir, step)
     save_config(cfg, workdir / "config.json")
 
@@ -264,13 +281,22 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
     bar = tqdm(total=total, initial=state.step, disable=not progress, desc="train",
                dynamic_ncols=True, leave=True)
     pending: list[dict] = []
-    evals_since_best, t0, t_last, s_last = 0, time.perf_counter(), time.perf_counter(), state.step
+    evals_since_best = run_state["evals_since_best"]
+    t0, t_last, s_last = time.perf_counter(), time.perf_counter(), state.step
     start_step = state.step
-    stopped = None
+    stopped = run_state["stopped"]
+    if stopped:
+        log.info("%s: the run already stopped at step %d (%s); use a new work dir to train on",
+                 workdir, state.step, stopped)
+
+    def saved_data_state():
+        return {"iterator": data_iter.get_state(), "evals_since_best": evals_since_best,
+                "stopped": stopped}
+
     params, opt_state = state.params, state.opt_state
     try:
         step = state.step
-        while step < total:
+        while step < total and not run_state["stopped"]:
             batch = _to_device(next(data_iter))
             params, opt_state, m = trainer.train_step(params, opt_state, batch, jnp.asarray(step))
             pending.append(m)
@@ -295,16 +321,15 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
             if val_batches and (step % cfg.train.eval_every == 0 or last or stopped):
                 vm = trainer.evaluate(params, val_batches)
                 mlog.write(step, "val", vm)
+                evals_since_best += 1
                 if ckpt.save_if_best(step, trainer.checkpoint_tree(state), val_loss=vm["loss"],
-                                     data_state=data_iter.get_state(), config=cfg_dict):
+                                     data_state=saved_data_state(), config=cfg_dict):
                     evals_since_best = 0
-                else:
-                    evals_since_best += 1
                 bar.write(f"step {step}: val loss {vm['loss']:.4g} (best {ckpt.best_val_loss:.4g})")
                 if cfg.train.early_stop_patience and evals_since_best >= cfg.train.early_stop_patience:
                     stopped = f"no validation improvement in {evals_since_best} evaluations"
             if step % cfg.ckpt.every == 0 or last or stopped:
-                ckpt.save(step, trainer.checkpoint_tree(state), data_state=data_iter.get_state(),
+                ckpt.save(step, trainer.checkpoint_tree(state), data_state=saved_data_state(),
                           config=cfg_dict)
             if stopped:
                 log.info("stopping at step %d: %s", step, stopped)
@@ -334,7 +359,8 @@ def load_trained(workdir: str | Path, *, best: bool = True) -> tuple[Trainer, An
     cfg = load_config(str(workdir / "config.json"))
     skeleton = MotionStore.open(cfg.data.store).skeleton if cfg.train.position_weight else None
     trainer = Trainer(cfg, cfg.model, skeleton)
-    ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best)
+    ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best,
+                           read_only=True)
     use_best = best and ckpt.best_step() is not None
     if not use_best and ckpt.latest_step() is None:
         raise CheckpointError(f"{workdir}: no checkpoint saved yet")

@@ -32,6 +32,9 @@ def test_overrides_set_nested_values_with_types():
     ("model.dropout=2.0", "dropout"),
     ("optim=1", "is a section"),
     ("train.steps", "section.key=value"),
+    ("train.steps=0", "steps must be > 0"),
+    ("ckpt.every=0", "every must be > 0"),
+    ("optim.schedule='linear'", "schedule"),
 ])
 def test_bad_overrides_are_errors(bad, match):
     with pytest.raises(ConfigError, match=match):

@@ -76,7 +76,9 @@ def test_cli_info_train_evaluate(tmp_path, capsys):
     assert "inputs (4, 8, 24) float32" in out and "windows/s" in out
     run = tmp_path / "run"
     assert main(["train", "--config", "tiny", "--workdir", str(run), "--no-progress", "--set",
-                 f"data.store={store!r}", "train.steps=6", "train.eval_every=3"]) == 0
+                 f"data.store={store!r}", "train.steps=6", "--set", "train.eval_every=3"]) == 0
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["train"]["steps"] == 6 and saved["train"]["eval_every"] == 3  # both --set kept
     assert main(["evaluate", "--workdir", str(run), "--splits", "test", "cross_clip",
                  "--json", str(tmp_path / "r.json")]) == 0
     res = json.loads((tmp_path / "r.json").read_text())

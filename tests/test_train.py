@@ -62,9 +62,11 @@ def _leaves(tree):
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
-def test_resume_is_exact(store_path, tmp_path):
+@pytest.mark.parametrize("schedule", [[], ["optim.schedule='cosine'", "optim.warmup_steps=2",
+                                          "optim.decay_steps=12"]])
+def test_resume_is_exact(store_path, tmp_path, schedule):
     """2N steps in one go == N steps, stop, resume, N more steps (same parameters)."""
-    common = ["train.eval_every=0", "ckpt.every=6", "train.log_every=3"]
+    common = ["train.eval_every=0", "ckpt.every=6", "train.log_every=3", *schedule]
     full = train_and_evaluate(tiny_cfg(store_path, "train.steps=12", *common), tmp_path / "a",
                               progress=False)
     train_and_evaluate(tiny_cfg(store_path, "train.steps=6", *common), tmp_path / "b", progress=False)
@@ -101,6 +103,23 @@ def test_corrupted_checkpoint_is_a_clear_error_and_is_kept(store_path, tmp_path)
         train_and_evaluate(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=8)),
                            tmp_path / "run", progress=False)
     assert {p: p.read_bytes() for p in files} == before
+
+
+def test_work_dir_reuse_rules(store_path, tmp_path):
+    cfg = ["train.steps=4", "train.eval_every=0"]
+    train_and_evaluate(tiny_cfg(store_path, *cfg), tmp_path / "run", progress=False)
+    with pytest.raises(CheckpointError, match="resume is off"):
+        train_and_evaluate(tiny_cfg(store_path, *cfg, "ckpt.resume=False"), tmp_path / "run",
+                           progress=False)
+    cosine = ["optim.schedule='cosine'", "train.eval_every=0"]
+    train_and_evaluate(tiny_cfg(store_path, "train.steps=4", *cosine), tmp_path / "cos", progress=False)
+    with pytest.raises(CheckpointError, match="decay_steps"):
+        train_and_evaluate(tiny_cfg(store_path, "train.steps=8", *cosine), tmp_path / "cos",
+                           progress=False)
+    # Training longer with the same constant schedule is a plain resume.
+    res = train_and_evaluate(tiny_cfg(store_path, "train.steps=6", "train.eval_every=0"),
+                             tmp_path / "run", progress=False)
+    assert res["steps"] == 6
 
 
 def test_incompatible_checkpoint_is_refused(store_path, tmp_path):

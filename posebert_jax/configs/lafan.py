@@ -9,8 +9,8 @@ input with linear fill of masked frames, a learnable start filter gated by the w
 roughness, noise-level conditioning of the tokens, no random-pose replacement, half the windows
 noise-free with up to 40% masked (the demo's two tasks), a joint-position loss next to the
 rotation loss, a small fast model (more steps per minute), every augmentation on, and early
-stopping on the validation split carved from test.bvh. 5000 steps take ~5.5 min on 2 cores;
-`train.time_limit_s` stops earlier on a slower machine.
+stopping on the validation split carved from test.bvh. 5000 steps take ~5.5 min on 2 cores
+(the demo adds a time limit, `--minutes`, so a slower machine still finishes).
 """
 from posebert_jax.augment import AugmentConfig
 from posebert_jax.config import CkptConfig, Config, OptimConfig, TrainConfig
@@ -29,6 +29,6 @@ def get_config() -> Config:
         augment=AugmentConfig(),
         optim=OptimConfig(lr=1e-3, schedule="cosine", warmup_steps=200, clip_norm=1.0),
         train=TrainConfig(steps=5000, batch_size=32, eval_every=250, log_every=50,
-                          position_weight=10.0, time_limit_s=330.0),
+                          position_weight=10.0),
         ckpt=CkptConfig(every=1000, keep=2),
     )
