@@ -18,6 +18,7 @@ import numpy as np
 
 from posebert_jax.config import apply_overrides, load_config
 from posebert_jax.rotations import rotvec_to_rotmat
+from posebert_jax.skeleton import Skeleton
 from posebert_jax.train import Trainer
 
 
@@ -36,7 +37,11 @@ def random_batch(model_cfg, B, T, seed=0):
 
 def bench(preset: str, B: int, T: int, repeats: int, overrides=()) -> dict:
     cfg = apply_overrides(load_config(preset), list(overrides))
-    trainer = Trainer(cfg, cfg.model)
+    J = cfg.model.num_joints
+    # Any tree of J joints for the position loss (its FK cost is the same for a chain).
+    skeleton = Skeleton(tuple(f"j{j}" for j in range(J)), tuple(range(-1, J - 1)),
+                        np.random.default_rng(0).normal(0, 0.1, (J, 3)))
+    trainer = Trainer(cfg, cfg.model, skeleton)
     state = trainer.init_state()
     params, opt = state.params, state.opt_state
     batch = random_batch(cfg.model, B, T)

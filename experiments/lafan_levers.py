@@ -6,6 +6,27 @@ Each variant = the `lafan` preset + overrides, trained for the same number of st
 train split, early-stopped on val, then scored on the held-out test split (denoise with
 0.05 rad noise, fill 30% dropped frames; MPJPE mm). Prints a table and writes results.json.
 Finished variants are skipped on a rerun (their work dirs are reused), so the study resumes.
+
+Measured on a shared 2-core CPU (1200 steps, B=32, T=16; input 48.6 / 11.7, Savitzky-Golay
+24.9 / 12.4; ms/step includes validation and other jobs on the machine):
+
+| variant (cumulative, see VARIANTS) | denoise | fill | ms/step |
+|---|---|---|---|
+| paper_mean_start | 59.9 | 67.7 | 134 |
+| paper_from_input | 41.4 | 35.0 | 130 |
+| no_random_poses | 35.7 | 26.8 | 140 |
+| matched_tasks (half the windows clean, mask <= 40%) | 40.1 | 21.5 | 128 |
+| linear_fill | 40.4 | 18.1 | 148 |
+| linear_fill_small (D=128) | 41.3 | 18.3 | 66 |
+| start_filter | 33.9 | 16.8 | 181 |
+| start_filter_sine | 33.5 | 17.2 | 160 |
+| position_loss_small | 29.6 | 17.0 | 74 |
+| gated_filter_small | 28.3 | 17.0 | 80 |
+| noise_conditioning_small (= the lafan preset) | 29.0 | 12.9 | 73 |
+| no_augmentation | 28.7 | 13.2 | 74 |
+
+At 1200 steps nothing overfits yet, so augmentation shows no effect here; the demo trains the
+preset for 5000 steps (best validation step near the end, see its report).
 """
 from __future__ import annotations
 
