@@ -7,22 +7,9 @@ from scipy.spatial.transform import Slerp
 from posebert_jax import augment as A
 from posebert_jax import representations as rep
 from posebert_jax.skeleton import SMPL_JOINT_NAMES, SMPL_PARENTS
+from motion_fixtures import ref_fk
 
 
-def ref_fk(rotmats, offsets, parents, root):
-    """Per-frame reference forward kinematics (plain loops)."""
-    N, J = rotmats.shape[:2]
-    pos = np.zeros((N, J, 3))
-    for n in range(N):
-        G = [None] * J
-        for j in range(J):
-            if parents[j] < 0:
-                G[j] = rotmats[n, j]
-                pos[n, j] = offsets[j] + root[n]
-            else:
-                G[j] = G[parents[j]] @ rotmats[n, j]
-                pos[n, j] = pos[n, parents[j]] + G[parents[j]] @ offsets[j]
-    return pos
 
 
 # LAFAN1-like: bones along local x, left/right differ in the sign of z; root offset off-plane

@@ -6,6 +6,7 @@ import scipy.signal
 from scipy.spatial.transform import Rotation
 
 from posebert_jax import baselines as B
+from motion_fixtures import qr_orthonormalise
 
 
 def _rotmats(rotvecs):
@@ -31,15 +32,6 @@ def _smooth_sequence(n=40, joints=3, seed=0):
     return turn @ r0  # (n, J, 3, 3)
 
 
-def _qr_orthonormalise(six):
-    """Reference 6D -> rotmat by QR of the 3x2 block (columns' signs fixed), third = cross."""
-    a = np.asarray(six, np.float64).reshape(-1, 3, 2)
-    out = []
-    for m in a:
-        q, r = np.linalg.qr(m)
-        q = q * np.sign(np.diag(r))
-        out.append(np.column_stack([q[:, 0], q[:, 1], np.cross(q[:, 0], q[:, 1])]))
-    return np.array(out).reshape(np.shape(six)[:-1] + (3, 3))
 
 
 def _assert_rotations(r, atol=1e-6):
@@ -103,7 +95,7 @@ def test_savgol_reduces_noise_and_matches_reference():
     assert err_out < 0.6 * err_in
     # Reference: SciPy filter on the 6D columns of each joint, then QR orthonormalisation.
     six = noisy[..., :, :2].reshape(60, 4, 6)
-    ref = _qr_orthonormalise(scipy.signal.savgol_filter(six, 9, 2, axis=0))
+    ref = qr_orthonormalise(scipy.signal.savgol_filter(six, 9, 2, axis=0))
     np.testing.assert_allclose(out, ref, atol=1e-10)
 
 
@@ -117,7 +109,7 @@ def test_savgol_fills_masked_frames_from_nearest():
     for t, src in {0: 1, 7: 6, 8: 6, 9: 10, 19: 18}.items():  # 8: tie 6 vs 10 -> earlier
         filled[t] = clean[src]
     out = B.savgol_baseline(corrupt, mask)
-    ref = _qr_orthonormalise(
+    ref = qr_orthonormalise(
         scipy.signal.savgol_filter(filled[..., :, :2].reshape(20, 2, 6), 9, 2, axis=0))
     np.testing.assert_allclose(out, ref, atol=1e-10)
     assert _angle_deg(out, clean).max() < 2.0  # fills are within a few frames of motion
@@ -149,7 +141,7 @@ def test_savgol_short_sequences(n, used):
     _assert_rotations(out, atol=1e-10)
     if used:
         six = seq[..., :, :2].reshape(n, 2, 6)
-        ref = _qr_orthonormalise(scipy.signal.savgol_filter(six, used, 2, axis=0))
+        ref = qr_orthonormalise(scipy.signal.savgol_filter(six, used, 2, axis=0))
         np.testing.assert_allclose(out, ref, atol=1e-10)
     else:  # too short for an order-2 fit: returned as is
         np.testing.assert_allclose(out, seq, atol=1e-12)

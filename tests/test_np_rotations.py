@@ -9,21 +9,13 @@ from scipy.spatial.transform import Slerp
 from posebert_jax import kinematics
 from posebert_jax import np_rotations as npr
 from posebert_jax import rotations as jrot
+from motion_fixtures import qr_orthonormalise, ref_fk
 
 
 def rand_rot(n, seed=0):
     return Rot.random(n, random_state=seed).as_matrix()
 
 
-def _qr_orthonormalise(six):
-    """Reference 6D -> rotmat by QR of the 3x2 block (columns' signs fixed), third = cross."""
-    a = np.asarray(six, np.float64).reshape(-1, 3, 2)
-    out = []
-    for m in a:
-        q, r = np.linalg.qr(m)
-        q = q * np.sign(np.diag(r))
-        out.append(np.column_stack([q[:, 0], q[:, 1], np.cross(q[:, 0], q[:, 1])]))
-    return np.array(out).reshape(np.shape(six)[:-1] + (3, 3))
 
 
 # ------------------------------------------------------------------------------------ 6D
@@ -47,7 +39,7 @@ def test_sixd_roundtrip_and_gram_schmidt_reference():
     np.testing.assert_array_equal(six[:, :2], r[:, 0, :2])  # layout R[..., :, :2] flattened
     np.testing.assert_allclose(npr.sixd_to_rotmat(six), r, atol=1e-12)
     noisy = six + 0.2 * np.random.default_rng(3).normal(size=six.shape)
-    np.testing.assert_allclose(npr.sixd_to_rotmat(noisy), _qr_orthonormalise(noisy), atol=1e-12)
+    np.testing.assert_allclose(npr.sixd_to_rotmat(noisy), qr_orthonormalise(noisy), atol=1e-12)
 
 
 def test_sixd_matches_jax_rotations():
@@ -147,20 +139,6 @@ def test_slerp_matches_jax_rotations_and_keeps_dtype():
 
 
 # ------------------------------------------------------------------------ forward kinematics
-def ref_fk(rotmats, offsets, parents, root):
-    """Per-frame reference forward kinematics (loops; independent of the module)."""
-    N, J = rotmats.shape[:2]
-    pos = np.zeros((N, J, 3))
-    for n in range(N):
-        G = [None] * J
-        for j in range(J):
-            if parents[j] < 0:
-                G[j] = rotmats[n, j]
-                pos[n, j] = offsets[j] + root[n]
-            else:
-                G[j] = G[parents[j]] @ rotmats[n, j]
-                pos[n, j] = pos[n, parents[j]] + G[parents[j]] @ offsets[j]
-    return pos
 
 
 def test_forward_kinematics():
