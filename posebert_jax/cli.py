@@ -141,9 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                      "(default: <cache>/data/lafan)")
     p.add_argument("--cache-dir", default=None, help="download cache (default: "
                                                       "$POSEBERT_JAX_CACHE or ~/.cache/posebert-jax)")
-    p.add_argument("--minutes", type=float, default=5.5,
+    p.add_argument("--minutes", type=float, default=6.5,
                    help="training time limit per model in minutes, two models (default: "
-                        "%(default)s; the preset's 5000 steps take about that on 2 CPU cores)")
+                        "%(default)s, a safety net: the preset's 5000 steps take ~5.5 min on 2 CPU cores)")
     p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[],
                    metavar="KEY=VALUE", help="config overrides applied to the lafan preset")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -110,7 +110,7 @@ def _table(report: dict) -> str:
 
 
 def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None,
-             minutes: float | None = 5.5, overrides=(), progress: bool = True) -> Path:
+             minutes: float | None = 6.5, overrides=(), progress: bool = True) -> Path:
     """Runs the whole demo and returns the path of report.md."""
     t0 = time.perf_counter()
     out = Path(out)

@@ -26,18 +26,39 @@ def test_window_starts_cover_every_frame(n, window, stride):
 def identity_predict(inputs, mask):
     B, T, D = inputs.shape
     return {"rotmats": jnp.asarray(sixd_to_rotmat(np.asarray(inputs).reshape(B, T, D // 6, 6))),
-            "tpos": jnp.broadcast_to(jnp.arange(T), (B, T))}
+            "sixd": jnp.asarray(inputs), "tpos": jnp.broadcast_to(jnp.arange(T), (B, T))}
 
 
 @pytest.mark.parametrize("n", [5, 16, 53])
-def test_predict_sequence_stitches_windows_back_in_order(n):
+@pytest.mark.parametrize("blend", ["centre", "average"])
+def test_predict_sequence_stitches_windows_back_in_order(n, blend):
     rot, _ = smooth_motion(np.random.default_rng(0), n, 4)
     x = rotations_to_input(rot).astype(np.float32)
-    out = predict_sequence(identity_predict, x, np.ones(n, np.float32), 16, stride=8)
+    out = predict_sequence(identity_predict, x, np.ones(n, np.float32), 16, blend=blend)
     np.testing.assert_allclose(out["rotmats"], rot, atol=1e-5)
-    if n > 16:  # interior frames come from a window where they sit near the centre
+    if n > 16 and blend == "centre":  # interior frames come from a window near its centre
         interior = out["tpos"][8:-8]
         assert interior.min() >= 4 and interior.max() <= 11
+
+
+def test_average_blend_is_the_triangle_weighted_mean():
+    n, T = 20, 8
+    rng = np.random.default_rng(5)
+    per_window = {}
+
+    def predict(inputs, mask):  # a different random 6D per window, so blending shows
+        vals = rng.normal(size=inputs.shape[:2] + (6,)).astype(np.float32)
+        per_window["v"] = vals
+        return {"sixd": jnp.asarray(vals)}
+
+    out = predict_sequence(predict, np.zeros((n, 6), np.float32), np.ones(n, np.float32), T,
+                           stride=2, batch_size=1000)
+    starts = window_starts(n, T, 2)
+    tri = 1 - np.abs(np.arange(T) - (T - 1) / 2) / (T / 2)
+    f = 9  # a frame covered by several windows
+    num = sum(tri[f - s] * per_window["v"][k, f - s] for k, s in enumerate(starts) if s <= f < s + T)
+    den = sum(tri[f - s] for s in starts if s <= f < s + T)
+    np.testing.assert_allclose(out["sixd"][f], num / den, rtol=1e-5)
 
 
 def test_drop_mask_fraction_and_determinism():
