@@ -244,8 +244,13 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
     "model_config", "steps", "best_step", "best_val_loss", "history", "seconds", "ms_per_step"}.
     """
     workdir = Path(workdir)
+    if store is None:
+        if not cfg.data.store or not Path(cfg.data.store).exists():
+            raise FileNotFoundError(
+                f"data store {cfg.data.store!r} does not exist: prepare one first (e.g. "
+                f"`posebert-jax prepare lafan`) or point --set data.store=PATH at one")
+        store = MotionStore.open(cfg.data.store)
     workdir.mkdir(parents=True, exist_ok=True)
-    store = store or MotionStore.open(cfg.data.store)
     model_cfg = resolve_model_config(cfg, store)
     cfg = dataclasses.replace(cfg, model=model_cfg)
     cfg_dict = to_dict(cfg)
