@@ -24,10 +24,7 @@ import numpy as np
 from posebert_jax.kinematics import FK_METHODS, forward_kinematics, tree_levels
 from posebert_jax.rotations import rotvec_to_rotmat
 
-try:
-    from posebert_jax.skeleton import SMPL_PARENTS
-except ImportError:  # skeleton without the SMPL tree yet
-    SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
+from posebert_jax.skeleton import SMPL_PARENTS
 
 # LAFAN1 (Ubisoft) skeleton: Hips; left leg 1-4; right leg 5-8; spine 9-11, neck 12, head 13;
 # left arm 14-17 and right arm 18-21 hang off Spine2 (11).

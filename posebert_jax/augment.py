@@ -2,7 +2,7 @@
 and placement in front of the camera. Pure vectorised NumPy (no per-frame loops).
 
 Why: our real MoCap is minutes, not AMASS's 40+ hours, and a PoseBERT trained on one LAFAN1 clip
-memorises it (DESIGN.md, "Measured"). Every augmentation below produces another physically valid
+memorises it (measured in the design notes). Every augmentation below produces another physically valid
 motion of the same skeleton, so they multiply the data at no labelling cost; they are on by
 default.
 

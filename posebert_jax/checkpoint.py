@@ -111,8 +111,10 @@ class RunCheckpointer:
                 config: dict | None = None) -> tuple[int, Any, dict, dict]:
         """Restores (step, state, data_state, saved_config) shaped like `state_like`.
 
-        `config`, when given, is compared with the saved one on every key except
-        `RESUMABLE_CHANGES` (run length, logging / eval / save intervals); a mismatch is a
+        `config`, when given, is compared with the saved one on every key except those in
+        `RESUMABLE_CHANGES` (run length and time limit, logging / eval / save intervals, early-stop
+        patience, reader threads and workers, checkpoint retention); under a cosine schedule
+        without `optim.decay_steps`, train.steps must not change either. A mismatch is a
         CheckpointError listing the differences.
         """
         mngr = self._best if best else self._last

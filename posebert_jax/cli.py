@@ -2,6 +2,8 @@
 
     posebert-jax demo [--out DIR]                        prepare LAFAN1, train, evaluate, report
     posebert-jax train --config PRESET|FILE --workdir DIR [--set key=value ...]
+    posebert-jax evaluate --workdir DIR [--splits test ...]  denoise / fill scores of a trained run
+    posebert-jax data --config PRESET|FILE             a few batches' shapes + windows/s
     posebert-jax info --config PRESET|FILE [--set key=value ...]
     posebert-jax prepare {lafan,bvh,asf,amass,...} ...   build a window store from MoCap
 """

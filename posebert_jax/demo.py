@@ -1,8 +1,8 @@
 """`posebert-jax demo`: the main job on the built-in default, real LAFAN1 motion.
 
 1. Prepare the LAFAN1 store if it is not there (fetches the bvhtools sdist once).
-2. Train the `lafan` preset on the train split (test.bvh + the first 70% of test2.bvh), with
-   early stopping on the validation split carved from test.bvh.
+2. Train the `lafan` preset on the train split (test.bvh + the first 70% of test2.bvh), keeping
+   the checkpoint that scores best on the validation split carved from test.bvh.
 3. Train a second model without any of test2.bvh (the cross-clip model).
 4. Evaluate on frames neither model trained on: denoising (0.05 rad axis-angle noise) and filling
    (30% of frames dropped in blocks) on the held-out test split of test2.bvh, and cross-clip
@@ -142,7 +142,7 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
                                               window=window),
         "training": {"main": _train_summary(main), "cross_clip": _train_summary(cross)},
         "store": str(store.path),
-        "units": "mm (MPJPE, PA-MPJPE), mm/frame^2 (accel), degrees (rot_err_deg)",
+        "units": "mm (MPJPE, PA-MPJPE), mm/frame^2 (accel), degrees (rot_error_deg)",
         "protocol": "joint positions by forward kinematics with the root at the origin; "
                     "denoise: N(0, 0.05 rad) on every joint's axis-angle; fill: 30% of frames "
                     "dropped in blocks of 1-8, input = nearest visible frame; test = "

@@ -2,7 +2,7 @@
 of the noisy input, the Savitzky-Golay baseline and PoseBERT side by side.
 
 Joint positions come from forward kinematics of the local rotations with the root at the origin
-(root orientation included, translation dropped), as in DESIGN.md "Measured"; errors are in mm.
+(root orientation included, translation dropped), as in the design notes' measurements; errors in mm.
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from posebert_jax import baselines, metrics
-from posebert_jax.kinematics import forward_kinematics
+from posebert_jax.kinematics import positions_root_at_origin
 from posebert_jax.masking import rotation_noise
 from posebert_jax.np_rotations import sixd_to_rotmat
 from posebert_jax.representations import rotations_to_input
@@ -121,8 +121,7 @@ def predict_sequence(predict_fn, inputs: np.ndarray, mask: np.ndarray, window: i
 
 @functools.lru_cache(maxsize=8)
 def _root_at_origin_fk(skeleton: Skeleton):
-    offsets = jnp.asarray(skeleton.offsets, jnp.float32).at[0].set(0.0)
-    return jax.jit(lambda r: forward_kinematics(r, offsets, skeleton.parents)[1])
+    return jax.jit(functools.partial(positions_root_at_origin, skeleton=skeleton))
 
 
 def positions_from_rotmats(rotmats: np.ndarray, skeleton: Skeleton) -> np.ndarray:
@@ -187,8 +186,6 @@ def evaluate_sequences(sequences: list[np.ndarray], skeleton: Skeleton, task: Ta
 def evaluate_workdir(workdir, *, store=None, splits=("test",), tasks=(DENOISE, FILL),
                      best: bool = True) -> dict:
     """Scores a trained work dir on whole sequences of `splits` of its store (or `store`)."""
-    from functools import partial
-
     from posebert_jax.store import MotionStore
     from posebert_jax.train import load_trained
     trainer, params, cfg = load_trained(workdir, best=best)
@@ -196,7 +193,7 @@ def evaluate_workdir(workdir, *, store=None, splits=("test",), tasks=(DENOISE, F
         raise ValueError(f"{workdir}: whole-sequence evaluation supports the rotation "
                          f"representation only, not {cfg.data.representation!r}")
     store = MotionStore.open(store or cfg.data.store)
-    predict = partial(trainer.predict, params)
+    predict = functools.partial(trainer.predict, params)
     out = {}
     for split in splits:
         seqs = [np.asarray(store.sequence_rotmats(i), np.float32) for i in store.split_sequences(split)]

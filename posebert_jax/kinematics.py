@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["forward_kinematics", "validate_parents", "joint_depths", "tree_levels",
-           "rest_positions", "DEFAULT_FK_METHOD", "FK_METHODS"]
+__all__ = ["forward_kinematics", "positions_root_at_origin", "validate_parents", "joint_depths",
+           "tree_levels", "rest_positions", "DEFAULT_FK_METHOD", "FK_METHODS"]
 
 FK_METHODS = ("unrolled", "levels")
 # Chosen by benchmarks/bench_fk.py. Measured on the 2-core CPU dev box (jax 0.10.2, shared,
@@ -209,6 +209,14 @@ def forward_kinematics(rotmats, offsets, parents, root_translation=None, *, meth
     root = jnp.broadcast_to(root, batch + (3,)).reshape(n, 3)
     rot_g, pos = fn(rotmats, offsets, parents, root, (n,))
     return rot_g.reshape(batch + (J, 3, 3)), pos.reshape(batch + (J, 3))
+
+
+def positions_root_at_origin(rotmats, skeleton):
+    """(..., J, 3, 3) local rotations -> (..., J, 3) joint positions of `skeleton` with the root
+    at the origin (its orientation kept, its translation dropped): what MPJPE compares and
+    the position loss fits."""
+    offsets = jnp.asarray(skeleton.offsets, jnp.float32).at[0].set(0.0)
+    return forward_kinematics(rotmats, offsets, skeleton.parents)[1]
 
 
 def rest_positions(offsets, parents):

@@ -73,11 +73,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-# Gram-Schmidt as defined by the contract (rotations.py is owned by helper "rotfk").
+from posebert_jax.representations import DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE
 from posebert_jax.rotations import sixd_to_rotmat
 
 __all__ = [
-    "PoseBERTConfig", "PRESETS", "RECOMMENDED_WINDOW", "preset", "PoseBERT", "count_params",
+    "PoseBERTConfig", "PRESETS", "preset", "PoseBERT", "count_params",
     "camera_inverse", "camera_project", "fill_nearest_visible", "identity_sixd",
     "sine_positional_encoding",
 ]
@@ -117,7 +117,7 @@ class PoseBERTConfig:
     regressor_iters: regressor applications after each layer (paper: 1).
     regressor_at_end: ablation -- transformer first, then `regressor_iters` iterations at the end.
     init_from: "mean" (paper: start from the mean pose) or "input" (start from the input's own
-        6D, inputs[..., :J*6], masked frames filled from the nearest visible frame; requires a
+        6D, inputs[..., :J*6], masked frames filled as `init_fill` says; requires a
         rotation input whose first J*6 entries are the same joints' 6D).
     init_fill: with init_from="input", how masked frames get their starting pose: "nearest"
         visible frame, or "linear" interpolation of the 6D between the previous and next
@@ -230,9 +230,6 @@ class PoseBERTConfig:
         return cls(**dict(d))
 
 
-# Sequence lengths the presets were designed for; T lives in the train/data config, not here.
-RECOMMENDED_WINDOW = {"smpl": 16, "mano": 76, "lafan": 16, "tiny": 8}
-
 PRESETS: dict[str, PoseBERTConfig] = {
     # Body, the paper's setting: 24 SMPL joints x 6D in and out.
     "smpl": PoseBERTConfig(input_dim=24 * 6, num_joints=24),  # == PoseBERTConfig()
@@ -342,34 +339,32 @@ def fill_linear_visible(values, visible, fallback):
     return jnp.where(any_vis, filled, jnp.asarray(fallback, values.dtype))
 
 
-def _image_half_size(image_size):
-    wh = jnp.broadcast_to(jnp.asarray(image_size, jnp.float32), (2,))
-    return wh / 2.0
+def _image_half_side(image_size):
+    """max(W, H) / 2: both image axes are normalised by the half of the longer side, as in
+    `representations.project_to_2d` / `translation_target` (which build the training targets)."""
+    return jnp.max(jnp.broadcast_to(jnp.asarray(image_size, jnp.float32), (2,))) / 2.0
 
 
-def camera_inverse(transl_params, *, focal: float = 1500.0, image_size):
+def camera_inverse(transl_params, *, focal: float = DEFAULT_FOCAL, image_size=DEFAULT_IMAGE_SIZE):
     """(x2d, y2d, nearness) (..., 3) -> camera-frame root position (x, y, z) (..., 3).
 
     Fixed pinhole camera of the paper: focal length `focal` (pixels), principal point at the
-    image centre, camera at the origin looking down +z. x2d, y2d are normalised to [-1, 1] over
-    the image (x2d = (u - W/2) / (W/2), y2d = (v - H/2) / (H/2)); nearness = log(1/z).
+    image centre, camera at the origin looking down +z; x2d = focal * x / z / (max(W, H) / 2),
+    likewise y2d; nearness = log(1/z). The jnp twin of `representations.translation_from_target`.
     image_size: W = H scalar or (W, H) in pixels.
     """
     p = jnp.asarray(transl_params)
-    half = _image_half_size(image_size)
-    z = jnp.exp(-p[..., 2])
-    x = p[..., 0] * half[0] * z / focal
-    y = p[..., 1] * half[1] * z / focal
-    return jnp.stack([x, y, z], axis=-1)
+    z = jnp.exp(-p[..., 2:3])
+    xy = p[..., :2] * (_image_half_side(image_size) / focal) * z
+    return jnp.concatenate([xy, z], axis=-1)
 
 
-def camera_project(xyz, *, focal: float = 1500.0, image_size):
+def camera_project(xyz, *, focal: float = DEFAULT_FOCAL, image_size=DEFAULT_IMAGE_SIZE):
     """Inverse of camera_inverse: camera-frame (x, y, z>0) (..., 3) -> (x2d, y2d, nearness)."""
     p = jnp.asarray(xyz)
-    half = _image_half_size(image_size)
-    z = p[..., 2]
-    return jnp.stack([focal * p[..., 0] / (z * half[0]), focal * p[..., 1] / (z * half[1]),
-                      -jnp.log(z)], axis=-1)
+    z = p[..., 2:3]
+    uv = p[..., :2] / z * (focal / _image_half_side(image_size))
+    return jnp.concatenate([uv, -jnp.log(z)], axis=-1)
 
 
 class _Keys:
@@ -533,7 +528,7 @@ class PoseBERT(nnx.Module):
             raise ValueError(f"{_FILE}: sequence length {inputs.shape[1]} exceeds "
                              f"max_len={cfg.max_len} of the learned positional encoding")
 
-    def _initial_pose(self, inputs, visible):
+    def _initial_pose(self, inputs, visible, rough=None):
         cfg = self.cfg
         mean = (np.asarray(cfg.mean_pose, np.float32) if cfg.mean_pose is not None
                 else identity_sixd(cfg.num_joints))
@@ -546,7 +541,9 @@ class PoseBERT(nnx.Module):
             filtered = temporal_filter(y, jax.nn.softmax(self.start_filter_logits[...]))
             if cfg.start_filter_gate:
                 a, b = self.start_gate[0], self.start_gate[1]
-                g = jax.nn.sigmoid(a * window_roughness(y, visible) + b)[:, None, None]
+                # visible frames keep their input values in y, so this equals the token statistic
+                rough = window_roughness(y, visible) if rough is None else rough
+                g = jax.nn.sigmoid(a * rough + b)[:, None, None]
                 filtered = y + g * (filtered - y)
             y = filtered
         return y
@@ -571,12 +568,13 @@ class PoseBERT(nnx.Module):
         else:
             pe = jnp.asarray(sine_positional_encoding(T, cfg.dim))[None]
         x = x + pe.astype(x.dtype)
+        rough = None
         if cfg.noise_conditioning:
             rough = window_roughness(inputs[..., :cfg.output_dim], visible)    # (B,)
             # ~[-1, 1] for clean (~1e-6) to noisy (~1e-2) windows
             x = x + self.noise_embed(((rough + 9.0) / 4.0)[:, None, None].astype(x.dtype))
 
-        y = self._initial_pose(inputs, visible)
+        y = self._initial_pose(inputs, visible, rough)
         with_t = cfg.predict_translation
         if with_t:
             t0 = np.zeros(3, np.float32) if cfg.mean_transl is None else np.asarray(

@@ -19,7 +19,7 @@ rotations, linear interpolation for the root translation.
 
 LAFAN1 splits (:func:`lafan_split_plan`, frame indices at the store fps, gap = 64 frames):
   * ``test.bvh``:  frames [0, floor(0.9 n)) -> "train"; 64 frames dropped; the rest -> "val"
-    (a small validation split for early stopping that never touches test frames);
+    (a small validation split for checkpoint selection / early stopping that never touches test frames);
   * ``test2.bvh``: frames [0, floor(0.7 n)) -> "train"; 64 frames dropped; the rest -> "test";
   * ``test2.bvh``: all frames again as split "cross_clip" (evaluation of a model that never saw
     test2.bvh). Every sequence has ``clip`` ("test.bvh" / "test2.bvh") in sequences.json, so such a
@@ -45,6 +45,7 @@ from typing import Iterable, Iterator, Mapping, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from posebert_jax import mocap_io
 from posebert_jax.skeleton import SMPL_JOINT_NAMES, SMPL_PARENTS, Skeleton
 from posebert_jax.store import MotionStore, StoreError, is_store, write_store
 
@@ -302,30 +303,15 @@ def lafan_split_plan(n_test: int, n_test2: int, *, gap: int = LAFAN_GAP, val_fra
 # ============================================================================================
 # loading helpers
 
-def _mocap_io():
-    try:
-        from posebert_jax import mocap_io
-    except ImportError as e:  # pragma: no cover - while mocap_io.py is being written
-        raise RuntimeError(f"posebert_jax.mocap_io is not available ({e})") from None
-    return mocap_io
-
-
 def _check_units(units: str | None) -> None:
     """Validate a length-unit override early (ValueError for an unknown unit)."""
     if units is not None:
-        _mocap_io().units_to_metres(units)
+        mocap_io.units_to_metres(units)
 
 
 def _load_bvh_metres(path: Path, units: str | None):
     """load_bvh in metres; ``units`` overrides the loader's guess of the file's unit."""
-    skel, motion = _mocap_io().load_bvh(path, to_metres=True, units=units)
-    return _as_metres(skel, path), motion
-
-
-def _as_metres(skel: Skeleton, path) -> Skeleton:
-    if skel.units != "m":  # defensive: to_metres=True already converts
-        skel = skel.scaled(_mocap_io().units_to_metres(skel.units), "m")
-    return skel
+    return mocap_io.load_bvh(path, to_metres=True, units=units)
 
 
 def _skeleton_key(skel: Skeleton) -> tuple:
@@ -546,7 +532,7 @@ def prepare_asf(asf, amc, out_dir, *, name: str = "asf", fps: float = 30, split:
     captures are 120 fps). ``units`` overrides the length unit (as in :func:`prepare_bvh`).
     Splits as in :func:`prepare_bvh`. Bad AMC files are skipped with a warning naming them.
     """
-    mio = _mocap_io()
+    mio = mocap_io
     asf = Path(asf)
     if not asf.is_file():
         raise FileNotFoundError(f"{asf}: ASF skeleton file not found")
@@ -559,7 +545,6 @@ def prepare_asf(asf, amc, out_dir, *, name: str = "asf", fps: float = 30, split:
         try:
             skel, motion = mio.load_asf_amc(asf, f, to_metres=True, units=units,
                                             fps=120.0 if src_fps is None else float(src_fps))
-            skel = _as_metres(skel, asf)
             R, t, s = _resample_motion(f, motion, fps)
         except (ValueError, OSError, UnicodeDecodeError) as e:
             log.warning("skipping %s: %s", f, e)

@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 from posebert_jax import data as data_lib
 from posebert_jax.checkpoint import CheckpointError, RunCheckpointer
 from posebert_jax.config import Config, save_config, to_dict
-from posebert_jax.kinematics import forward_kinematics
+from posebert_jax.kinematics import positions_root_at_origin
 from posebert_jax.model import PoseBERT, PoseBERTConfig
 from posebert_jax.store import MotionStore
 
@@ -94,12 +94,12 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
 def mean_pose_from_store(store: MotionStore, data_cfg) -> tuple[float, ...]:
     """Mean 6D pose over the training frames (split + clip filters of `data_cfg`),
     re-orthonormalised: the regression's start (or its no-visible-frame fallback)."""
-    from posebert_jax.rotations import rotmat_to_sixd, sixd_to_rotmat
+    from posebert_jax.np_rotations import rotmat_to_sixd, sixd_to_rotmat
     idx = data_lib.select_sequences(store, data_cfg.train_split, clips=data_cfg.clips,
                                     exclude_clips=data_cfg.exclude_clips)
     sums = sum(np.asarray(store.rotations[store.sequence_slice(i)], np.float64).sum(0) for i in idx)
     count = sum(store.sequences[i].length for i in idx)
-    mean = np.asarray(rotmat_to_sixd(sixd_to_rotmat(jnp.asarray(sums / count, jnp.float32))))
+    mean = rotmat_to_sixd(sixd_to_rotmat(sums / count))
     return tuple(float(v) for v in mean.reshape(-1))
 
 
@@ -135,8 +135,7 @@ class Trainer:
         kw = dict(masked_weight=cfg.train.masked_weight, translation_weight=cfg.train.translation_weight,
                   position_weight=cfg.train.position_weight, joint_positions=None)
         if skeleton is not None:
-            offsets = jnp.asarray(skeleton.offsets, jnp.float32).at[0].set(0.0)
-            kw["joint_positions"] = lambda r: forward_kinematics(r, offsets, skeleton.parents)[1]
+            kw["joint_positions"] = partial(positions_root_at_origin, skeleton=skeleton)
         self._loss = partial(pose_loss, **kw)
         self.train_step = jax.jit(self._train_step, donate_argnums=(0, 1))
         self.eval_step = jax.jit(self._eval_step)

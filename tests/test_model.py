@@ -467,6 +467,12 @@ def test_camera_inverse_hand_case_and_round_trip():
     back = camera_inverse(camera_project(xyz, focal=1000.0, image_size=(640, 480)),
                           focal=1000.0, image_size=(640, 480))
     np.testing.assert_allclose(np.asarray(back), xyz, rtol=1e-5)
+    # The same convention as the training targets (non-square image: max(W, H) / 2).
+    from posebert_jax.representations import translation_from_target, translation_target
+    np.testing.assert_allclose(np.asarray(camera_project(xyz, image_size=(1024, 768))),
+                               translation_target(xyz, image_size=(1024, 768)), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(camera_inverse(p, image_size=(1024, 768))),
+                               translation_from_target(p, image_size=(1024, 768)), rtol=1e-5)
 
 
 # ---------------------------------------------------------------------------------------------

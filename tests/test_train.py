@@ -135,7 +135,7 @@ def test_position_loss_matches_numpy_forward_kinematics():
     from motion_fixtures import TINY_SKELETON, smooth_motion
 
     from posebert_jax.np_rotations import forward_kinematics as np_fk
-    from posebert_jax.train import forward_kinematics
+    from posebert_jax.kinematics import positions_root_at_origin
     rng = np.random.default_rng(4)
     pred, _ = smooth_motion(rng, 6, 4)
     gt, _ = smooth_motion(rng, 6, 4)
@@ -144,7 +144,8 @@ def test_position_loss_matches_numpy_forward_kinematics():
     batch = {"target_rotmats": gt, "mask": ones, "valid": ones}
     offsets = TINY_SKELETON.offsets.copy()
     offsets[0] = 0.0
-    fk = lambda r: forward_kinematics(r, jnp.asarray(offsets, jnp.float32), TINY_SKELETON.parents)[1]
+    def fk(r):
+        return positions_root_at_origin(r, TINY_SKELETON)
     loss, m = pose_loss({"rotmats": pred}, batch, position_weight=10.0, joint_positions=fk)
     p_pred = np_fk(pred.reshape(-1, 4, 3, 3), offsets, TINY_SKELETON.parents)[1]
     p_gt = np_fk(gt.reshape(-1, 4, 3, 3), offsets, TINY_SKELETON.parents)[1]

@@ -8,8 +8,9 @@ is measured by experiments/lafan_levers.py (numbers in its docstring): regressio
 input with linear fill of masked frames, a learnable start filter gated by the window's
 roughness, noise-level conditioning of the tokens, no random-pose replacement, half the windows
 noise-free with up to 40% masked (the demo's two tasks), a joint-position loss next to the
-rotation loss, a small fast model (more steps per minute), every augmentation on, and early
-stopping on the validation split carved from test.bvh. 5000 steps take ~5.5 min on 2 cores
+rotation loss, a small fast model (more steps per minute), every augmentation on, and the
+best checkpoint by the validation split carved from test.bvh (set train.early_stop_patience
+to also stop early). 5000 steps take ~5.5 min on 2 cores
 (the demo adds a time limit, `--minutes`, so a slower machine still finishes).
 """
 from posebert_jax.augment import AugmentConfig
