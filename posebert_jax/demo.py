@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from posebert_jax.config import apply_overrides, load_config, save_config
-from posebert_jax.evaluate import DENOISE, FILL, evaluate_sequences, make_task_input, predict_sequence
+from posebert_jax.evaluate import (DENOISE, FILL, evaluate_sequences, format_table,
+                                   make_task_input, predict_sequence, split_rotmats)
 from posebert_jax.prepare import ensure_lafan
 from posebert_jax.representations import rotations_to_input
 from posebert_jax.train import train_and_evaluate
@@ -29,10 +30,6 @@ from posebert_jax.train import train_and_evaluate
 log = logging.getLogger(__name__)
 
 CROSS_CLIP_EXCLUDE = ("test2.bvh",)
-
-
-def _sequences(store, split: str) -> list[np.ndarray]:
-    return [np.asarray(store.sequence_rotmats(i), np.float32) for i in store.split_sequences(split)]
 
 
 def _predictor(res):
@@ -95,20 +92,6 @@ def plot_example(clean, skeleton, predict_fn, window, path: Path, *, frames=120)
     plt.close(fig)
 
 
-def _table(report: dict) -> str:
-    rows = ["| task | frames | input MPJPE | Savitzky-Golay MPJPE | PoseBERT MPJPE | "
-            "PoseBERT PA-MPJPE | PoseBERT accel |",
-            "|---|---|---|---|---|---|---|"]
-    for key in ("denoise", "fill", "cross_clip_denoise", "cross_clip_fill"):
-        r = report.get(key)
-        if not r:
-            continue
-        rows.append(f"| {key} | {r['num_frames']} | {r['input']['mpjpe']:.1f} | "
-                    f"{r['savgol']['mpjpe']:.1f} | {r['posebert']['mpjpe']:.1f} | "
-                    f"{r['posebert']['pa_mpjpe']:.1f} | {r['posebert'].get('accel', float('nan')):.2f} |")
-    return "\n".join(rows)
-
-
 def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None,
              minutes: float | None = 6.5, overrides=(), progress: bool = True) -> Path:
     """Runs the whole demo and returns the path of report.md."""
@@ -130,8 +113,8 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
     cross = train_and_evaluate(cross_cfg, out / "run_cross_clip", store=store, progress=progress)
 
     print("[3/3] evaluating on held-out frames")
-    test = _sequences(store, "test")
-    cross_seqs = _sequences(store, "cross_clip")
+    test = split_rotmats(store, "test")
+    cross_seqs = split_rotmats(store, "cross_clip")
     sk = store.skeleton
     report = {
         "denoise": evaluate_sequences(test, sk, DENOISE, predict_fn=_predictor(main), window=window),
@@ -155,10 +138,10 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     plot_loss_curves({"main": main["history"], "cross-clip": cross["history"]}, out / "loss_curves.png")
     plot_example(test[0], sk, _predictor(main), window, out / "example.png")
-    md = (f"# PoseBERT demo on LAFAN1\n\n{_table(report)}\n\nMPJPE in mm. {report['protocol']}.\n\n"
+    md = (f"# PoseBERT demo on LAFAN1\n\n{format_table(report)}\n\nMPJPE in mm. {report['protocol']}.\n\n"
           f"Training: {json.dumps(report['training'])}\n\n![loss](loss_curves.png)\n\n"
           f"![example](example.png)\n")
     (out / "report.md").write_text(md)
-    print("\n" + _table(report))
+    print("\n" + format_table(report))
     print(f"\ndone in {report['seconds'] / 60:.1f} min")
     return out / "report.md"

@@ -129,14 +129,13 @@ def positions_from_rotmats(rotmats: np.ndarray, skeleton: Skeleton) -> np.ndarra
     return np.asarray(_root_at_origin_fk(skeleton)(jnp.asarray(rotmats, jnp.float32)))
 
 
-def _summary(preds, gts, gt_positions, skeleton, valids=None) -> dict:
+def _summary(preds, pred_positions, gts, gt_positions, valids=None) -> dict:
     """Frame-weighted mean of per-sequence metrics (so accelerations never span two clips)."""
     per, weights = [], []
-    for k, (pred, gt, gt_pos) in enumerate(zip(preds, gts, gt_positions)):
+    for k, (pred, pos, gt, gt_pos) in enumerate(zip(preds, pred_positions, gts, gt_positions)):
         v = None if valids is None else valids[k]
         if v is not None and v.sum() == 0:
             continue
-        pos = positions_from_rotmats(pred, skeleton)
         per.append(metrics.pose_metrics(pos, gt_pos, v, pred_rotmats=pred, gt_rotmats=gt))
         weights.append(per[-1].pop("frames"))
     keys = set.intersection(*(set(m) for m in per))
@@ -174,13 +173,19 @@ def evaluate_sequences(sequences: list[np.ndarray], skeleton: Skeleton, task: Ta
         if not preds:
             continue
         preds = [np.asarray(p, np.float32) for p in preds]
-        report[name] = _summary(preds, gts, gt_pos, skeleton)
+        pos = [positions_from_rotmats(p, skeleton) for p in preds]  # once, for both summaries
+        report[name] = _summary(preds, pos, gts, gt_pos)
         if task.drop_fraction > 0:
-            miss = _summary(preds, gts, gt_pos, skeleton, [(m == 0).astype(np.float32) for m in masks])
+            miss = _summary(preds, pos, gts, gt_pos, [(m == 0).astype(np.float32) for m in masks])
             report[name].update({f"{k}_missing": v for k, v in miss.items() if k != "accel"})
     report["num_frames"] = int(sum(len(g) for g in gts))
     report["task"] = dataclasses.asdict(task)
     return report
+
+
+def split_rotmats(store, split: str) -> list[np.ndarray]:
+    """The clean (N, J, 3, 3) float32 rotations of every sequence of a store's split."""
+    return [np.asarray(store.sequence_rotmats(i), np.float32) for i in store.split_sequences(split)]
 
 
 def evaluate_workdir(workdir, *, store=None, splits=("test",), tasks=(DENOISE, FILL),
@@ -196,7 +201,7 @@ def evaluate_workdir(workdir, *, store=None, splits=("test",), tasks=(DENOISE, F
     predict = functools.partial(trainer.predict, params)
     out = {}
     for split in splits:
-        seqs = [np.asarray(store.sequence_rotmats(i), np.float32) for i in store.split_sequences(split)]
+        seqs = split_rotmats(store, split)
         for task in tasks:
             out[f"{split}_{task.name}"] = evaluate_sequences(
                 seqs, store.skeleton, task, predict_fn=predict, window=cfg.data.window)
@@ -204,14 +209,17 @@ def evaluate_workdir(workdir, *, store=None, splits=("test",), tasks=(DENOISE, F
 
 
 def format_table(results: dict) -> str:
-    """A Markdown table of MPJPE (mm) for input / savgol / posebert per evaluated task."""
-    lines = ["| task | frames | input | Savitzky-Golay | PoseBERT | PoseBERT PA-MPJPE |",
-             "|---|---|---|---|---|---|"]
+    """A Markdown table (MPJPE mm of input / savgol / posebert, PoseBERT PA-MPJPE and accel)
+    of every task result in `results` (other entries are skipped)."""
+    lines = ["| task | frames | input MPJPE | Savitzky-Golay MPJPE | PoseBERT MPJPE | "
+             "PoseBERT PA-MPJPE | PoseBERT accel |",
+             "|---|---|---|---|---|---|---|"]
+    nan = float("nan")
     for key, r in results.items():
         if not isinstance(r, dict) or "input" not in r:
             continue
         pb = r.get("posebert", {})
         lines.append(f"| {key} | {r['num_frames']} | {r['input']['mpjpe']:.1f} | "
-                     f"{r['savgol']['mpjpe']:.1f} | {pb.get('mpjpe', float('nan')):.1f} | "
-                     f"{pb.get('pa_mpjpe', float('nan')):.1f} |")
+                     f"{r['savgol']['mpjpe']:.1f} | {pb.get('mpjpe', nan):.1f} | "
+                     f"{pb.get('pa_mpjpe', nan):.1f} | {pb.get('accel', nan):.2f} |")
     return "\n".join(lines)
