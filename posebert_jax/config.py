@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import ast
 import dataclasses
-import importlib
 import importlib.util
 import json
 import types
@@ -22,6 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from posebert_jax.augment import AugmentConfig
+from posebert_jax.configs import get_config as preset_config
+from posebert_jax.configs import names as preset_names
 from posebert_jax.data import DataConfig
 from posebert_jax.masking import MaskConfig
 from posebert_jax.model import PoseBERTConfig
@@ -108,7 +109,8 @@ class Config:
     name: str = "custom"
 
 
-PRESETS = ("tiny", "smpl", "mano", "lafan")
+# The registry is the configs/ package (one file per preset); this is its list at import time.
+PRESETS = preset_names()
 
 
 # ----------------------------------------------------------------------- dict <-> dataclass
@@ -242,11 +244,12 @@ def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Conf
 # ---------------------------------------------------------------------------------- loading
 def load_config(spec: str) -> Config:
     """A preset name, a Python file defining get_config(), or a saved config .json."""
-    if spec in PRESETS:
-        return importlib.import_module(f"posebert_jax.configs.{spec}").get_config()
+    if spec in preset_names():
+        return preset_config(spec)
     path = Path(spec)
     if not path.exists():
-        raise ConfigError(f"config {spec!r} is neither a preset {PRESETS} nor an existing file")
+        raise ConfigError(f"config {spec!r} is neither a preset ({', '.join(preset_names())}) "
+                          f"nor an existing file")
     if path.suffix == ".json":
         try:
             d = json.loads(path.read_text())

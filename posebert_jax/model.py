@@ -1,4 +1,4 @@
-"""PoseBERT (Baradel et al., TPAMI 2022) in Flax NNX: config, presets and the model.
+"""PoseBERT (Baradel et al., TPAMI 2022) in Flax NNX: config and the model (presets: `posebert_jax.configs`).
 
 A transformer over T per-frame pose vectors that regresses a clean, complete sequence of
 per-joint rotations (6D -> Gram-Schmidt -> rotation matrices), plus an optional camera-centric
@@ -77,7 +77,7 @@ from posebert_jax.representations import DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE
 from posebert_jax.rotations import sixd_to_rotmat
 
 __all__ = [
-    "PoseBERTConfig", "PRESETS", "preset", "PoseBERT", "count_params",
+    "PoseBERTConfig", "PoseBERT", "count_params",
     "camera_inverse", "camera_project", "fill_nearest_visible", "identity_sixd",
     "sine_positional_encoding",
 ]
@@ -228,35 +228,6 @@ class PoseBERTConfig:
         if unknown:
             raise ValueError(f"{_FILE}: PoseBERTConfig: unknown keys {unknown}")
         return cls(**dict(d))
-
-
-PRESETS: dict[str, PoseBERTConfig] = {
-    # Body, the paper's setting: 24 SMPL joints x 6D in and out.
-    "smpl": PoseBERTConfig(input_dim=24 * 6, num_joints=24),  # == PoseBERTConfig()
-    # Hands: input 21 MANO keypoints, bone-length normalised and canonicalised, + the 6D of the
-    # canonicalising rotation (3K+6 = 69, paper "Input 3D representation"); output the 16 MANO
-    # joint rotations (root + 15) as 6D. The camera-centric variant adds the 2D keypoints:
-    # input_dim=69+42=111, predict_translation=True. The paper trains hands on T=76.
-    "mano": PoseBERTConfig(input_dim=21 * 3 + 6, num_joints=16),
-    # LAFAN1 BVH skeleton (22 joints), minutes of data: a small fast model that starts its
-    # regression from the (noisy) input, masked frames linearly interpolated, through a
-    # learnable temporal filter gated by the window's roughness, which also conditions the
-    # tokens (experiments/lafan_levers.py measures each choice).
-    "lafan": PoseBERTConfig(input_dim=22 * 6, num_joints=22, dim=128, depth=4, num_heads=4,
-                            head_dim=32, mlp_dim=256, dropout=0.1, init_from="input",
-                            init_fill="linear", start_filter=9, start_filter_gate=True,
-                            noise_conditioning=True),
-    # Tests: a few thousand parameters.
-    "tiny": PoseBERTConfig(input_dim=4 * 6, num_joints=4, dim=32, depth=2, num_heads=2,
-                           head_dim=16, mlp_dim=64, dropout=0.1, max_len=64),
-}
-
-
-def preset(name: str, **overrides) -> PoseBERTConfig:
-    """PRESETS[name] with `overrides` applied (dataclasses.replace, so validation re-runs)."""
-    if name not in PRESETS:
-        raise ValueError(f"{_FILE}: unknown model preset {name!r}; known: {sorted(PRESETS)}")
-    return dataclasses.replace(PRESETS[name], **overrides) if overrides else PRESETS[name]
 
 
 # ----------------------------------------------------------------------------------------------

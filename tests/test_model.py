@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from posebert_jax.model import (PRESETS, PoseBERT, PoseBERTConfig, camera_inverse, fill_linear_visible,
+from posebert_jax.configs import model_preset as preset
+from posebert_jax.configs import names as preset_names
+from posebert_jax.model import (PoseBERT, PoseBERTConfig, camera_inverse, fill_linear_visible,
                                 temporal_filter, window_roughness,
-                                camera_project, count_params, fill_nearest_visible, preset,
+                                camera_project, count_params, fill_nearest_visible,
                                 sine_positional_encoding)
 
 B, T = 2, 8
@@ -132,7 +134,7 @@ def hand_param_count(cfg):
 # Shapes and parameter counts
 # ---------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("name", sorted(PRESETS))
+@pytest.mark.parametrize("name", preset_names())
 def test_preset_shapes_abstract(name):
     cfg = preset(name)
     x = jax.ShapeDtypeStruct((3, 16, cfg.input_dim), jnp.float32)

@@ -17,14 +17,20 @@ from posebert_jax.augment import AugmentConfig
 from posebert_jax.config import CkptConfig, Config, OptimConfig, TrainConfig
 from posebert_jax.data import DataConfig
 from posebert_jax.masking import MaskConfig
-from posebert_jax.model import preset
+from posebert_jax.model import PoseBERTConfig
 from posebert_jax.prepare import default_data_dir
 
 
 def get_config() -> Config:
     return Config(
         name="lafan",
-        model=preset("lafan"),
+        # 22 joints, minutes of data: a small fast model that starts its regression from the
+        # (noisy) input, masked frames linearly interpolated, through a learnable temporal filter
+        # gated by the window's roughness, which also conditions the tokens.
+        model=PoseBERTConfig(input_dim=22 * 6, num_joints=22, dim=128, depth=4, num_heads=4,
+                             head_dim=32, mlp_dim=256, dropout=0.1, init_from="input",
+                             init_fill="linear", start_filter=9, start_filter_gate=True,
+                             noise_conditioning=True),
         data=DataConfig(store=str(default_data_dir("lafan")), train_split="train", window=16),
         mask=MaskConfig(random_pose=False, noise_prob=0.5, mask_upper=0.4),
         augment=AugmentConfig(),

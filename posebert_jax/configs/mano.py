@@ -7,14 +7,18 @@ from posebert_jax.augment import AugmentConfig
 from posebert_jax.config import CkptConfig, Config, OptimConfig, TrainConfig
 from posebert_jax.data import DataConfig
 from posebert_jax.masking import MaskConfig
-from posebert_jax.model import preset
+from posebert_jax.model import PoseBERTConfig
 from posebert_jax.prepare import default_data_dir
 
 
 def get_config() -> Config:
     return Config(
         name="mano",
-        model=preset("mano"),
+        # Input 21 MANO keypoints, bone-length normalised and canonicalised, + the 6D of the
+        # canonicalising rotation (3K+6 = 69, paper "Input 3D representation"); output the 16
+        # MANO joint rotations (root + 15) as 6D. The camera-centric variant adds the 2D
+        # keypoints: input_dim=69+42=111, predict_translation=True.
+        model=PoseBERTConfig(input_dim=21 * 3 + 6, num_joints=16),
         data=DataConfig(store=str(default_data_dir("mano")), window=76, representation="keypoints3d"),
         mask=MaskConfig(noise=False, keypoint_noise=True, keypoint_noise_std=1e-2,
                         random_pose=True, random_pose_fraction=0.25),

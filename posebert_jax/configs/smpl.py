@@ -9,14 +9,14 @@ from posebert_jax.augment import AugmentConfig
 from posebert_jax.config import CkptConfig, Config, OptimConfig, TrainConfig
 from posebert_jax.data import DataConfig
 from posebert_jax.masking import MaskConfig
-from posebert_jax.model import preset
+from posebert_jax.model import PoseBERTConfig
 from posebert_jax.prepare import default_data_dir
 
 
 def get_config() -> Config:
     return Config(
         name="smpl",
-        model=preset("smpl"),
+        model=PoseBERTConfig(input_dim=24 * 6, num_joints=24),  # == PoseBERTConfig()
         data=DataConfig(store=str(default_data_dir("amass")), window=16),
         mask=MaskConfig(),
         # AMASS is large: mirroring / warping stay available but the paper used none.

@@ -6,13 +6,14 @@ from posebert_jax.augment import AugmentConfig
 from posebert_jax.config import CkptConfig, Config, OptimConfig, TrainConfig
 from posebert_jax.data import DataConfig
 from posebert_jax.masking import MaskConfig
-from posebert_jax.model import preset
+from posebert_jax.model import PoseBERTConfig
 
 
 def get_config() -> Config:
     return Config(
         name="tiny",
-        model=preset("tiny"),
+        model=PoseBERTConfig(input_dim=4 * 6, num_joints=4, dim=32, depth=2, num_heads=2,
+                             head_dim=16, mlp_dim=64, dropout=0.1, max_len=64),
         data=DataConfig(store="", window=8, read_threads=0, prefetch_batches=0),
         mask=MaskConfig(),
         augment=AugmentConfig(),
