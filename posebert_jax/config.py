@@ -79,11 +79,13 @@ class TrainConfig:
     early_stop_patience: int = 0    # stop after this many evals without improvement (0 = never)
     time_limit_s: float = 0.0       # stop after this many seconds of training (0 = no limit)
     num_workers: int = 0            # grain worker processes for the data pipeline
+    devices: int = 0                # data-parallel devices (0 = all of every process); see parallel.py
 
     def __post_init__(self):
         _check_positive(self, "steps", "batch_size", "log_every")
         _check_non_negative(self, "eval_every", "early_stop_patience", "time_limit_s",
-                            "num_workers", "position_weight", "translation_weight", "masked_weight")
+                            "num_workers", "position_weight", "translation_weight", "masked_weight",
+                            "devices")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -270,4 +272,6 @@ def load_config(spec: str) -> Config:
 
 
 def save_config(cfg: Config, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+    """Writes the resolved config as JSON, atomically (a kill leaves the old file or the new)."""
+    from posebert_jax.workdir import write_json
+    write_json(path, to_dict(cfg))

@@ -488,7 +488,8 @@ def make_train_dataset(store, split: str | Sequence[str], *, window: int, batch_
                        seed: int, data_cfg: DataConfig | None = None,
                        mask_cfg: MaskConfig | None = None, aug_cfg: AugmentConfig | None = None,
                        num_workers: int = 0,
-                       sequence_filter: Callable[[Any], bool] | None = None):
+                       sequence_filter: Callable[[Any], bool] | None = None,
+                       shard_index: int = 0, shard_count: int = 1):
     """The infinite training stream of batches (see the module docstring) as a grain IterDataset.
 
     ``iter(ds)`` gives an iterator with ``get_state()`` / ``set_state(state)``; the state is a
@@ -498,6 +499,10 @@ def make_train_dataset(store, split: str | Sequence[str], *, window: int, batch_
     ``sequence_filter`` (a predicate on SequenceInfo, applied once here) select sequences.
     num_workers > 0 computes batches in that many grain worker processes (spawned: call from
     under ``if __name__ == "__main__":`` in scripts); the batches are identical to num_workers=0.
+    shard_index / shard_count: this process's share when several read one stream (multi-host
+    data parallelism, `posebert_jax.parallel`): batches shard_index, shard_index + shard_count, ...
+    of the stream, so the processes read disjoint windows and together, at each step, exactly the
+    windows of one batch_size * shard_count batch; (0, 1) is the whole stream.
     """
     import grain
 
@@ -523,6 +528,10 @@ def make_train_dataset(store, split: str | Sequence[str], *, window: int, batch_
                         aug_cfg=aug_cfg)
     ds = (grain.MapDataset.source(src).seed(int(seed)).shuffle().repeat()
           .random_map(wt).batch(int(batch_size), drop_remainder=True).random_map(bt))
+    if not 0 <= shard_index < shard_count:
+        raise ValueError(f"make_train_dataset: shard {shard_index} of {shard_count} does not exist")
+    if shard_count > 1:  # lazy: a process computes only its own batches
+        ds = ds[shard_index::shard_count]
     ids = ds.to_iter_dataset(grain.ReadOptions(num_threads=max(0, data_cfg.read_threads),
                                                prefetch_buffer_size=max(0, data_cfg.prefetch_batches)))
     if num_workers > 0:
