@@ -272,6 +272,4 @@ def load_config(spec: str) -> Config:
 
 
 def save_config(cfg: Config, path: str | Path) -> None:
-    """Writes the resolved config as JSON, atomically (a kill leaves the old file or the new)."""
-    from posebert_jax.workdir import write_json
-    write_json(path, to_dict(cfg))
+    Path(path).write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
