@@ -46,8 +46,8 @@ def param_table(model_cfg) -> tuple[int, dict[str, int]]:
     import jax
     from flax import nnx
 
-    from posebert_jax.model import PoseBERT
-    abstract = nnx.eval_shape(lambda: PoseBERT(model_cfg, rngs=nnx.Rngs(0)))
+    from posebert_jax.model import build_model
+    abstract = nnx.eval_shape(lambda: build_model(model_cfg, nnx.Rngs(0)))
     groups: dict[str, int] = {}
     for path, leaf in jax.tree_util.tree_leaves_with_path(nnx.state(abstract, nnx.Param)):
         name = str(getattr(path[0], "key", path[0]))
@@ -61,7 +61,7 @@ def cmd_info(args) -> int:
     from posebert_jax.config import to_dict
     cfg = _resolved_config(args)
     m = cfg.model
-    print(f"config {cfg.name}: PoseBERT D={m.dim} L={m.depth} heads={m.num_heads}x{m.head_dim} "
+    print(f"config {cfg.name}: {'PoseBERT' if m.arch == 'posebert' else 'bi-GRU'} D={m.dim} L={m.depth} heads={m.num_heads}x{m.head_dim} "
           f"mlp={m.mlp_dim} input_dim={m.input_dim} joints={m.num_joints} T={cfg.data.window} "
           f"init_from={m.init_from}")
     total, groups = param_table(m)

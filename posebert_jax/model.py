@@ -77,7 +77,7 @@ from posebert_jax.representations import DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE
 from posebert_jax.rotations import sixd_to_rotmat
 
 __all__ = [
-    "PoseBERTConfig", "PoseBERT", "count_params",
+    "PoseBERTConfig", "PoseBERT", "build_model", "count_params",
     "camera_inverse", "camera_project", "fill_nearest_visible", "identity_sixd",
     "sine_positional_encoding",
 ]
@@ -87,6 +87,7 @@ _POS_ENCODINGS = ("learned", "sine")
 _INIT_FROM = ("mean", "input")
 _INIT_FILLS = ("nearest", "linear")
 _DTYPES = ("float32", "bfloat16", "float16")
+_ARCHS = ("posebert", "bigru")
 # PyTorch's nn.LayerNorm default, so imported official weights behave identically.
 _LN_EPS = 1e-5
 
@@ -137,6 +138,8 @@ class PoseBERTConfig:
     mean_transl: (3,) starting (x2d, y2d, nearness); None -> zeros (image centre, z = 1).
     dtype: compute dtype of the Linear/LayerNorm layers ("bfloat16" for mixed precision);
         parameters, the pose estimate and the outputs stay float32.
+    arch: "posebert" (the transformer) or "bigru" (the paper's bidirectional-GRU baseline,
+        `bigru.BiGRU`, same contract and fields); `build_model` picks the class.
     """
 
     input_dim: int = 24 * 6
@@ -161,6 +164,7 @@ class PoseBERTConfig:
     mean_pose: tuple[float, ...] | None = None
     mean_transl: tuple[float, ...] | None = None
     dtype: str = "float32"
+    arch: str = "posebert"
 
     def __post_init__(self):
         def bad(msg):
@@ -192,6 +196,8 @@ class PoseBERTConfig:
                 f"but input_dim={self.input_dim} < 6*num_joints={6 * self.num_joints}")
         if self.dtype not in _DTYPES:
             bad(f"dtype must be one of {_DTYPES}, got {self.dtype!r}")
+        if self.arch not in _ARCHS:
+            bad(f"arch must be one of {_ARCHS}, got {self.arch!r}")
         # JSON round trips give lists; store tuples of floats so the config stays hashable.
         for name, size in (("mean_pose", 6 * self.num_joints), ("mean_transl", 3)):
             v = getattr(self, name)
@@ -579,6 +585,14 @@ class PoseBERT(nnx.Module):
             out["transl_params"] = yt
             out["layers_transl"] = jnp.stack(layers_t)
         return out
+
+
+def build_model(cfg: PoseBERTConfig, rngs: nnx.Rngs) -> nnx.Module:
+    """The model `cfg.arch` names: PoseBERT, or the bidirectional-GRU baseline (`bigru.BiGRU`)."""
+    if cfg.arch == "bigru":
+        from posebert_jax.bigru import BiGRU  # bigru imports this module
+        return BiGRU(cfg, rngs=rngs)
+    return PoseBERT(cfg, rngs=rngs)
 
 
 def count_params(model: nnx.Module) -> int:

@@ -32,7 +32,7 @@ from posebert_jax import data as data_lib
 from posebert_jax.checkpoint import CheckpointError, RunCheckpointer
 from posebert_jax.config import Config, save_config, to_dict
 from posebert_jax.kinematics import positions_root_at_origin
-from posebert_jax.model import PoseBERT, PoseBERTConfig
+from posebert_jax.model import PoseBERT, PoseBERTConfig, build_model
 from posebert_jax.store import MotionStore
 
 log = logging.getLogger(__name__)
@@ -127,7 +127,7 @@ class Trainer:
     def __init__(self, cfg: Config, model_cfg: PoseBERTConfig, skeleton=None):
         self.cfg = cfg
         self.model_cfg = model_cfg
-        model = PoseBERT(model_cfg, rngs=nnx.Rngs(cfg.train.seed))
+        model = build_model(model_cfg, nnx.Rngs(cfg.train.seed))  # model_cfg.arch picks it
         self.graphdef, params, self.rest = nnx.split(model, nnx.Param, ...)
         self.tx = make_optimizer(cfg)
         self.init_params = params
