@@ -30,6 +30,9 @@ def _resolved_config(args):
 
 
 def cmd_train(args) -> int:
+    from posebert_jax.parallel import initialize_distributed
+    initialize_distributed(args.coordinator, args.num_processes, args.process_id,
+                           auto=args.distributed)  # before any JAX computation; no-op alone
     from posebert_jax.train import train_and_evaluate
     cfg = _resolved_config(args)
     res = train_and_evaluate(cfg, args.workdir, progress=not args.no_progress)
@@ -157,6 +160,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workdir", required=True, help="run folder: config.json, metrics.jsonl, "
                                                      "checkpoints/, best/")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group("several hosts (one process per host; README: Several devices and hosts)")
+    g.add_argument("--distributed", action="store_true",
+                   help="join a multi-host run, letting JAX detect SLURM / Open MPI / Kubernetes")
+    g.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="process 0's address, the same on every host (env JAX_COORDINATOR_ADDRESS)")
+    g.add_argument("--num-processes", type=int, metavar="N", help="env JAX_NUM_PROCESSES")
+    g.add_argument("--process-id", type=int, metavar="I", help="0..N-1 (env JAX_PROCESS_ID)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="score a trained work dir: denoise / fill on whole sequences",
