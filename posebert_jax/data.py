@@ -43,7 +43,6 @@ False skips them).
 from __future__ import annotations
 
 import dataclasses
-import fnmatch
 import logging
 import math
 import os
@@ -61,7 +60,7 @@ from posebert_jax.masking import MaskConfig
 
 __all__ = ["DataConfig", "WindowSource", "WindowTransform", "BatchTransform", "InputEncoder",
            "make_train_dataset", "make_eval_windows", "input_dim", "no_augmentation",
-           "select_sequences", "BATCH_KEYS", "REPRESENTATIONS"]
+           "window_starts", "mean_pose_from_store", "BATCH_KEYS", "REPRESENTATIONS"]
 
 log = logging.getLogger(__name__)
 
@@ -131,52 +130,30 @@ def no_augmentation(aug_cfg: AugmentConfig | None = None) -> AugmentConfig:
 def _open_store(store):
     if isinstance(store, (str, os.PathLike)):
         from posebert_jax.store import MotionStore
+    """A store folder path, or an opened `MotionStore` (returned as is)."""
         return MotionStore.open(Path(store).expanduser())
     return store
 
 
-def _store_label(store) -> str:
-    return str(getattr(store, "path", type(store).__name__))
+def window_starts(n: int, window: int, stride: int) -> np.ndarray:
+    """(K,) int64 starts of the windows covering frames [0, n): every ``stride`` frames plus one
+    window flush with the end, so the tail is seen; ``[0]`` when n <= window (one window, padded
+    when n < window). The one window-start rule (training windows and sequence evaluation)."""
+    if n <= window:
+        return np.zeros(1, np.int64)
+    starts = np.arange(0, n - window + 1, stride, dtype=np.int64)
+    return np.unique(np.append(starts, n - window))
 
 
-def _clip_of(seq) -> str:
-    clip = getattr(seq, "clip", None)
-    if clip is None:
-        clip = (getattr(seq, "meta", None) or {}).get("clip", seq.name)
-    return str(clip)
-
-
-def _matches(seq, patterns) -> bool:
-    keys = (_clip_of(seq), str(seq.name))
-    return any(fnmatch.fnmatchcase(k, p) for p in patterns for k in keys)
-
-
-def select_sequences(store, split: str | Sequence[str], *, clips: Sequence[str] | None = None,
-                     exclude_clips: Sequence[str] = (),
-                     sequence_filter: Callable[[Any], bool] | None = None) -> list[int]:
-    """Indices of the store's sequences in ``split`` (a name or several), filtered by clip patterns
-    (see `DataConfig`) and an optional predicate on the SequenceInfo. Raises ValueError naming the
-    store when a split does not exist or nothing is left."""
-    splits = [split] if isinstance(split, str) else list(split)
-    present = {s.split for s in store.sequences}
-    missing = [s for s in splits if s not in present]
-    if missing:
-        raise ValueError(f"{_store_label(store)}: no split(s) {missing} (splits: {sorted(present)})")
-    out = []
-    for i, s in enumerate(store.sequences):
-        if s.split not in splits:
-            continue
-        if clips is not None and not _matches(s, clips):
-            continue
-        if exclude_clips and _matches(s, exclude_clips):
-            continue
-        if sequence_filter is not None and not sequence_filter(s):
-            continue
-        out.append(i)
-    if not out:
-        raise ValueError(f"{_store_label(store)}: no sequences left in split(s) {splits} with clips="
-                         f"{clips}, exclude_clips={list(exclude_clips)}")
-    return out
+def mean_pose_from_store(store, data_cfg: DataConfig) -> tuple[float, ...]:
+    """Mean 6D pose (J*6 floats) over the training frames (split + clip filters of ``data_cfg``),
+    re-orthonormalised: the regression's start (or its no-visible-frame fallback)."""
+    idx = store.split_sequences(data_cfg.train_split, clips=data_cfg.clips,
+                                exclude_clips=data_cfg.exclude_clips)
+    sums = sum(np.asarray(store.rotations[store.sequence_slice(i)], np.float64).sum(0) for i in idx)
+    count = sum(store.sequences[i].length for i in idx)
+    mean = npr.rotmat_to_sixd(npr.sixd_to_rotmat(sums / count))
+    return tuple(float(v) for v in mean.reshape(-1))
 
 
 class WindowSource:
@@ -189,8 +166,8 @@ class WindowSource:
     window leaves room for time-warping faster than real time), ``offset`` = window start - span
     start, ``seq`` and ``start`` (sequence index and window start in it).
 
-    Pickles without its arrays when the store is a folder on disk (each grain worker memory-maps
-    the files itself), so a 40-hour store is never copied between processes.
+    Pickles without its arrays (each grain worker memory-maps the store's files itself), so a
+    40-hour store is never copied between processes.
     """
 
     def __init__(self, store, split: str | Sequence[str], window: int, *, stride: int = 1,
@@ -200,41 +177,30 @@ class WindowSource:
         store = _open_store(store)
         self.window = int(window)
         self.context = max(int(context or window), self.window)
-        seqs = select_sequences(store, split, clips=clips, exclude_clips=exclude_clips,
-                                sequence_filter=sequence_filter)
+        seqs = store.split_sequences(split, clips=clips, exclude_clips=exclude_clips,
+                                     sequence_filter=sequence_filter)
         seq_idx, starts = [], []
         for i in seqs:
             n = int(store.sequences[i].length)
-            if n >= self.window:
-                st = np.arange(0, n - self.window + 1, int(stride))
-                if st[-1] != n - self.window:
-                    st = np.append(st, n - self.window)
-            elif pad_short:
-                st = np.zeros(1, np.int64)
-            else:
+            if n < self.window and not pad_short:
                 continue
             seq_idx.append(np.full(len(st), i))
             starts.append(st)
+            st = window_starts(n, self.window, int(stride))
         if not seq_idx:
-            raise ValueError(f"{_store_label(store)}: split {split!r} has no sequence of at least "
+            raise ValueError(f"{store.path}: split {split!r} has no sequence of at least "
                              f"{self.window} frames (pad_short=False)")
         self.seq_index = np.concatenate(seq_idx).astype(np.int64)
         self.starts = np.concatenate(starts).astype(np.int64)
         self.seq_start = np.array([s.start for s in store.sequences], np.int64)
         self.seq_length = np.array([s.length for s in store.sequences], np.int64)
         self.sequence_names = tuple(str(s.name) for s in store.sequences)
-        path = getattr(store, "path", None)
-        self._path = (str(path) if path is not None and (Path(path) / "rotations.npy").is_file()
-                      else None)
+        self._path = str(store.path)
         self._arrays = (store.rotations, store.root_translation)
-        if self._path is None:  # an in-memory store: pickle its arrays
-            self._arrays = (np.asarray(store.rotations, np.float32),
-                            np.asarray(store.root_translation, np.float32))
 
     def __getstate__(self):
         st = self.__dict__.copy()
-        if self._path is not None:
-            st["_arrays"] = None
+        st["_arrays"] = None  # each process maps the files itself
         return st
 
     def _get_arrays(self):
@@ -260,7 +226,7 @@ class WindowSource:
                 "offset": start - a, "seq": s, "start": start}
 
     def __repr__(self):
-        return (f"WindowSource({self._path or 'in-memory'}, windows={len(self)}, "
+        return (f"WindowSource({self._path}, windows={len(self)}, "
                 f"T={self.window}, context={self.context})")
 
 
@@ -459,9 +425,9 @@ class BatchTransform:
 def _up_axis(store, aug_cfg: AugmentConfig) -> str:
     if aug_cfg.up_axis is not None:
         return aug_cfg.up_axis
-    up = (getattr(store, "manifest", None) or {}).get("up_axis", "y")
+    up = store.manifest.get("up_axis", "y")
     if up not in aug_lib.AXES:
-        raise ValueError(f"{_store_label(store)}: manifest up_axis {up!r} is not 'x', 'y' or 'z'")
+        raise ValueError(f"{store.path}: manifest up_axis {up!r} is not 'x', 'y' or 'z'")
     return up
 
 
@@ -473,7 +439,7 @@ def _mirror_spec(store, aug_cfg: AugmentConfig, up_axis: str) -> MirrorSpec | No
         return MirrorSpec.from_skeleton(sk.names, sk.parents, sk.offsets, up_axis=up_axis,
                                         tolerance=aug_cfg.mirror_tolerance)
     except ValueError as e:
-        log.warning("%s: mirroring disabled: %s", _store_label(store), e)
+        log.warning("%s: mirroring disabled: %s", store.path, e)
         return None
 
 
@@ -488,6 +454,18 @@ def make_train_dataset(store, split: str | Sequence[str], *, window: int, batch_
                        seed: int, data_cfg: DataConfig | None = None,
                        mask_cfg: MaskConfig | None = None, aug_cfg: AugmentConfig | None = None,
                        num_workers: int = 0,
+def _warn_if_all_padded(store, src: WindowSource, split) -> None:
+    """A store whose every selected sequence is shorter than the window trains on padding only:
+    say so (with the numbers) instead of training silently on mostly empty windows."""
+    lengths = src.seq_length[np.unique(src.seq_index)]
+    if lengths.max() < src.window:
+        pad = 1.0 - float(np.minimum(lengths, src.window).mean()) / src.window
+        log.warning("%s: every sequence of split %r is shorter than the window (longest %d < %d "
+                    "frames): every training window is padded, %.0f%% of its frames on average; "
+                    "use a smaller data.window or longer sequences", store.path, split,
+                    int(lengths.max()), src.window, 100 * pad)
+
+
                        sequence_filter: Callable[[Any], bool] | None = None,
                        shard_index: int = 0, shard_count: int = 1):
     """The infinite training stream of batches (see the module docstring) as a grain IterDataset.
@@ -522,6 +500,7 @@ def make_train_dataset(store, split: str | Sequence[str], *, window: int, batch_
     mirror_spec = _mirror_spec(store, aug_cfg, up)
     wt = WindowTransform(window, aug_cfg, mask_cfg, num_joints=sk.num_joints, camera=camera,
                          can_mirror=mirror_spec is not None)
+    _warn_if_all_padded(store, src, split)
     enc = InputEncoder(data_cfg.representation, sk, focal=data_cfg.focal,
                        image_size=data_cfg.image_size)
     bt = BatchTransform(enc, mask_cfg, up_axis=up, mirror_spec=mirror_spec, camera=camera,
@@ -561,8 +540,8 @@ def make_eval_windows(store, split: str | Sequence[str], T: int, stride: int | N
     store = _open_store(store)
     T = int(T)
     stride = int(stride or T)
-    seqs = select_sequences(store, split, clips=clips, exclude_clips=exclude_clips,
-                            sequence_filter=sequence_filter)
+    seqs = store.split_sequences(split, clips=clips, exclude_clips=exclude_clips,
+                                 sequence_filter=sequence_filter)
     sk = store.skeleton
     enc = InputEncoder(data_cfg.representation, sk, focal=data_cfg.focal,
                        image_size=data_cfg.image_size)

@@ -7,10 +7,8 @@ no Python loop. Two traversals are offered (see `benchmarks/bench_fk.py` for the
 * ``method="unrolled"``: one 3x3 matmul per joint, in joint order.
 * ``method="levels"``: joints grouped by depth, one batched matmul per depth level.
 
-This module also re-exports the body-model and MoCap loaders (`BodyModel`, `load_body_model`,
-`lbs`, `Motion`, `load_bvh`, `load_asf_amc`) so `posebert_jax.kinematics.*` is the one
-place to import them from. Those modules import `forward_kinematics` from here, so the
-re-exports sit at the bottom (resolved lazily), after everything they need is defined.
+Training side (JAX). Its NumPy twin for the data side is `np_rotations.forward_kinematics`
+(also the home of the rest pose, `np_rotations.rest_positions`).
 """
 from __future__ import annotations
 
@@ -21,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["forward_kinematics", "positions_root_at_origin", "validate_parents", "joint_depths",
-           "tree_levels", "rest_positions", "DEFAULT_FK_METHOD", "FK_METHODS"]
+           "tree_levels", "DEFAULT_FK_METHOD", "FK_METHODS"]
 
 FK_METHODS = ("unrolled", "levels")
 # Chosen by benchmarks/bench_fk.py. Measured on the 2-core CPU dev box (jax 0.10.2, shared,
@@ -217,43 +215,3 @@ def positions_root_at_origin(rotmats, skeleton):
     the position loss fits."""
     offsets = jnp.asarray(skeleton.offsets, jnp.float32).at[0].set(0.0)
     return forward_kinematics(rotmats, offsets, skeleton.parents)[1]
-
-
-def rest_positions(offsets, parents):
-    """Joint positions (J, 3) of the rest pose (identity rotations): cumulative offsets."""
-    offsets = jnp.asarray(offsets)
-    J = len(validate_parents(parents))
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=jnp.result_type(offsets.dtype, jnp.float32)),
-                           offsets.shape[:-2] + (J, 3, 3))
-    return forward_kinematics(eye, offsets, parents)[1]
-
-
-# Re-exports (see module docstring). They are resolved lazily (PEP 562 module __getattr__)
-# because body_model.py / mocap_io.py import `forward_kinematics` from here: an eager
-# `from posebert_jax.body_model import BodyModel` at this point fails with "partially
-# initialized module" whenever body_model is imported before kinematics. Lazily, both import
-# orders work, `from posebert_jax.kinematics import lbs` works, and a missing module only
-# fails when its names are used.
-_REEXPORTS = {
-    "BodyModel": "posebert_jax.body_model",
-    "load_body_model": "posebert_jax.body_model",
-    "lbs": "posebert_jax.body_model",
-    "Motion": "posebert_jax.mocap_io",
-    "load_bvh": "posebert_jax.mocap_io",
-    "load_asf_amc": "posebert_jax.mocap_io",
-}
-__all__ += list(_REEXPORTS)
-
-
-def __getattr__(name):
-    module = _REEXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    import importlib
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value  # cache: later lookups skip __getattr__
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_REEXPORTS))

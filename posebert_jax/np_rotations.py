@@ -17,7 +17,8 @@ from typing import Sequence
 import numpy as np
 
 __all__ = ["rotmat_to_sixd", "sixd_to_rotmat", "rotvec_to_rotmat", "axis_angle_rotmat",
-           "rotmat_to_quat", "quat_to_rotmat", "slerp_rotmat", "forward_kinematics"]
+           "rotmat_to_quat", "quat_to_rotmat", "slerp_rotmat", "euler_to_rotmat",
+           "forward_kinematics", "rest_positions"]
 
 _EPS = 1e-8
 
@@ -89,6 +90,47 @@ def axis_angle_rotmat(angle: np.ndarray, axis: int) -> np.ndarray:
     R[..., j, j] = c
     R[..., i, j] = -s
     R[..., j, i] = s
+    return R
+
+
+def euler_to_rotmat(angles: np.ndarray, order: str, degrees: bool = True) -> np.ndarray:
+    """Euler angles (..., len(order)) -> rotation matrices (..., 3, 3) (== ``rotations.euler_to_rotmat``).
+
+    ``angles[..., i]`` goes with axis ``order[i]``. Uppercase order = intrinsic (the BVH/ASF
+    meaning, SciPy's uppercase): "ZYX" -> Rz(a0) @ Ry(a1) @ Rx(a2); lowercase = extrinsic:
+    "zyx" -> Rx(a2) @ Ry(a1) @ Rz(a0). Orders of 1 or 2 axes are accepted. Float input keeps its
+    dtype; other input is computed in float64.
+    """
+    if not isinstance(order, str) or not 1 <= len(order) <= 3 or \
+            not (order.isupper() or order.islower()) or any(c not in "xyzXYZ" for c in order):
+        raise ValueError(f"np_rotations.euler_to_rotmat: order must be 1-3 letters from XYZ, all "
+                         f"uppercase (intrinsic) or all lowercase (extrinsic), got {order!r}")
+    a = np.asarray(angles)
+    if a.dtype.kind != "f":
+        a = a.astype(np.float64)
+    if a.ndim < 1 or a.shape[-1] != len(order):
+        raise ValueError(f"np_rotations.euler_to_rotmat: angles must have shape (..., {len(order)}) "
+                         f"for order {order!r}, got {a.shape}")
+    if degrees:
+        a = np.deg2rad(a)
+    mats = []
+    for i, c in enumerate(order.lower()):
+        axis = "xyz".index(c)
+        x = a[..., i]
+        cs, sn = np.cos(x), np.sin(x)
+        j, k = [(1, 2), (2, 0), (0, 1)][axis]  # the plane that rotates (right-handed)
+        R = np.zeros(x.shape + (3, 3), a.dtype)
+        R[..., axis, axis] = 1.0
+        R[..., j, j] = cs
+        R[..., k, k] = cs
+        R[..., j, k] = -sn
+        R[..., k, j] = sn
+        mats.append(R)
+    if order.islower():
+        mats = mats[::-1]
+    R = mats[0]
+    for m in mats[1:]:
+        R = R @ m
     return R
 
 
@@ -195,3 +237,13 @@ def forward_kinematics(rotmats: np.ndarray, offsets: np.ndarray, parents: Sequen
             g[j] = g[par] @ rotmats[..., j, :, :]
             p[j] = p[par] + g[par] @ offsets[j]
     return np.stack(g, axis=-3), np.stack(p, axis=-2).astype(rotmats.dtype)
+
+
+def rest_positions(offsets: np.ndarray, parents: Sequence[int]) -> np.ndarray:
+    """Joint positions (J, 3) float64 of the rest pose (every rotation identity): the offsets
+    summed along each joint's chain (``forward_kinematics`` with identity rotations)."""
+    offsets = np.asarray(offsets, dtype=np.float64)
+    pos = np.zeros_like(offsets)
+    for j, p in enumerate(parents):  # over joints, not frames
+        pos[j] = offsets[j] + (pos[p] if p >= 0 else 0.0)
+    return pos

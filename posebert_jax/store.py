@@ -12,6 +12,9 @@ Layout of a store folder (``format_version`` 1)::
                                              (root at offsets[0] + root_translation)
     sequences.json        [{name, start, length, split, ...per-sequence metadata}]
     skeleton.json         Skeleton.to_dict() (offsets in metres)
+    posebert-jax-store.json  {format: "posebert-jax-store", format_version}: the marker that says
+                          this tool wrote the folder (stores written before the marker existed
+                          are recognised by their manifest's format fields)
 
 All frames of all sequences are concatenated along axis 0 (F frames in total); a sequence is the
 slice ``[start, start + length)``. Reading maps the arrays (``np.load(mmap_mode="r")``) so a
@@ -19,37 +22,45 @@ slice ``[start, start + length)``. Reading maps the arrays (``np.load(mmap_mode=
 
 Writing is atomic: :func:`write_store` fills a hidden temporary sibling folder, and only once every
 file is complete does it swap that folder in place of the target (old store moved aside, new one
-renamed in, old one deleted). A failure at any point leaves the previous store untouched.
+renamed in, old one deleted). A failure at any point leaves the previous store untouched, and a
+kill between the two renames is finished (or rolled back) by the next write to that path.
+Only folders this tool provably wrote are ever replaced or deleted (`store_kind`): a folder with
+any other file in it, or a manifest.json that is not a store's, is refused.
 Sequences are streamed, so writing a large dataset does not hold it in memory either.
 """
 from __future__ import annotations
 
 import dataclasses
+import fnmatch
 import json
 import logging
 import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from posebert_jax.np_rotations import rotmat_to_sixd, sixd_to_rotmat
+from posebert_jax.np_rotations import forward_kinematics, rotmat_to_sixd, sixd_to_rotmat
 from posebert_jax.skeleton import Skeleton
 
-__all__ = ["FORMAT_VERSION", "StoreError", "SequenceInfo", "MotionStore", "write_store",
-           "is_store"]
+__all__ = ["FORMAT_VERSION", "STORE_MARKER", "StoreError", "SequenceInfo", "MotionStore",
+           "write_store", "is_store", "store_kind", "check_target", "recover_interrupted_write"]
 
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
+FORMAT_NAME = "posebert-jax-store"
+STORE_MARKER = "posebert-jax-store.json"
+# Every file write_store puts in a store folder: nothing else is ever deleted with it.
+_STORE_FILES = frozenset({"manifest.json", "rotations.npy", "root_translation.npy", "positions.npy",
+                          "sequences.json", "skeleton.json", STORE_MARKER})
 _ARRAYS = ("rotations", "root_translation", "positions")
 _RESERVED_SEQ_KEYS = ("name", "start", "length", "split", "rotmats", "root_translation")
 _RESERVED_MANIFEST_KEYS = ("format_version", "name", "fps", "num_frames", "num_sequences",
                            "num_joints", "splits", "rotation_format", "units", "source")
-# Frames per forward-kinematics call: bounds memory for long sequences and, with padding of the
-# last chunk, keeps one array shape per skeleton (one jit compilation, if FK is jitted).
+# Frames per forward-kinematics call: bounds the float64 temporaries for long sequences.
 _FK_CHUNK = 4096
 # Fixed .npy header size so the header can be rewritten in place once the frame count is known.
 _NPY_HEADER_BYTES = 128
@@ -86,28 +97,15 @@ class SequenceInfo:
 # forward kinematics
 
 def _fk_positions(rotmats: np.ndarray, skeleton: Skeleton, root_translation: np.ndarray) -> np.ndarray:
-    """Positions (N, J, 3) float32 via ``kinematics.forward_kinematics``, chunked.
-
-    The shared FK, so stored positions follow exactly the project's convention. Imported here, not
-    at module level: kinematics imports JAX, and readers of a store (grain workers) must not.
-    """
-    from posebert_jax.kinematics import forward_kinematics
+    """Positions (N, J, 3) float32 by ``np_rotations.forward_kinematics`` (the data side's FK, the
+    NumPy twin of ``kinematics.forward_kinematics``), in float64 and in chunks of frames."""
     n = rotmats.shape[0]
     out = np.empty((n, skeleton.num_joints, 3), np.float32)
-    offsets = np.asarray(skeleton.offsets, np.float32)
+    offsets = np.asarray(skeleton.offsets, np.float64)
     for s in range(0, n, _FK_CHUNK):
-        r = rotmats[s:s + _FK_CHUNK]
-        t = root_translation[s:s + _FK_CHUNK]
-        m = r.shape[0]
-        # pad to a power of two (<= _FK_CHUNK): a handful of shapes per skeleton, so a jitted
-        # FK compiles a few times per store, not once per sequence length
-        size = min(_FK_CHUNK, 1 << max(6, (m - 1).bit_length()))
-        if m < size:
-            r = np.concatenate([r, np.broadcast_to(np.eye(3, dtype=r.dtype),
-                                                   (size - m, *r.shape[1:]))])
-            t = np.concatenate([t, np.zeros((size - m, 3), t.dtype)])
-        _, pos = forward_kinematics(r, offsets, tuple(skeleton.parents), t)
-        out[s:s + m] = np.asarray(pos)[:m]
+        r = np.asarray(rotmats[s:s + _FK_CHUNK], np.float64)
+        t = np.asarray(root_translation[s:s + _FK_CHUNK], np.float64)
+        out[s:s + len(r)] = forward_kinematics(r, offsets, skeleton.parents, t)[1]
     return out
 
 
@@ -160,9 +158,144 @@ def _write_json(path: Path, obj) -> None:
         os.fsync(f.fileno())
 
 
+def _read_json_or_none(f: Path):
+    try:
+        with open(f) as fh:
+            return json.load(fh)
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+
+
+def _written_by_us(path: Path) -> tuple[bool, str]:
+    """(True, "") when ``path`` (a folder holding only store file names) carries this tool's marker
+    or, for stores written before the marker, a manifest with this format's fields."""
+    marker = _read_json_or_none(path / STORE_MARKER)
+    if isinstance(marker, dict) and marker.get("format") == FORMAT_NAME:
+        return True, ""
+    m = _read_json_or_none(path / "manifest.json")
+    if (isinstance(m, dict) and m.get("format_version") == FORMAT_VERSION
+            and m.get("rotation_format") == "sixd" and m.get("units") == "m"
+            and all(k in m for k in ("num_frames", "num_joints", "splits"))):
+        return True, ""
+    if (path / "manifest.json").exists():
+        return False, "its manifest.json is not a posebert-jax store manifest"
+    return False, f"it has no {STORE_MARKER} nor manifest.json"
+
+
+def store_kind(path: str | os.PathLike) -> tuple[str, str]:
+    """What is at ``path``, as (kind, detail):
+
+    "absent" (nothing), "empty" (an empty folder), "store" (a store this tool wrote that opens),
+    "broken" (a folder this tool wrote that does not open; detail = why) or "foreign" (anything
+    else: a file, a folder with files this tool did not write, a manifest.json that is not a
+    store's; detail = why). Only "empty", "store" and "broken" may ever be replaced.
+    """
+    path = Path(path)
+    if not path.exists() and not path.is_symlink():
+        return "absent", ""
+    if not path.is_dir():
+        return "foreign", f"{path} is not a store: it is not a folder"
+    entries = sorted(p.name for p in path.iterdir())
+    if not entries:
+        return "empty", ""
+    others = [e for e in entries if e not in _STORE_FILES]
+    if others:
+        shown = ", ".join(others[:5]) + (f" (+{len(others) - 5} more)" if len(others) > 5 else "")
+        return "foreign", f"{path} is not a store: it holds files a store does not have: {shown}"
+    ours, why = _written_by_us(path)
+    if not ours:
+        return "foreign", f"{path} is not a posebert-jax store: {why}"
+    try:
+        MotionStore.open(path)
+    except StoreError as e:
+        return "broken", str(e)
+    return "store", ""
+
+
 def is_store(path: str | os.PathLike) -> bool:
-    """True when ``path`` is a folder holding a manifest.json (a store, possibly a broken one)."""
-    return (Path(path) / "manifest.json").is_file()
+    """True when ``path`` is a store folder this tool wrote (possibly a broken one)."""
+    return store_kind(path)[0] in ("store", "broken")
+
+
+def check_target(path: str | os.PathLike, *, force: bool = False) -> str:
+    """Check, before any input is read, that a store may be written at ``path``; returns its kind.
+
+    Finishes an interrupted write first (`recover_interrupted_write`). Raises StoreError for a
+    "foreign" target (never replaced), and for an existing "store" or "broken" one unless
+    ``force``.
+    """
+    path = Path(path)
+    recover_interrupted_write(path)
+    kind, detail = store_kind(path)
+    if kind == "foreign":
+        raise StoreError(f"{detail}; refusing to write a store there (nothing was changed): "
+                         "choose another output folder")
+    if kind in ("store", "broken") and not force:
+        what = "a store" if kind == "store" else f"a broken store ({detail})"
+        raise StoreError(f"{path} already holds {what}; use --force to rebuild it")
+    return kind
+
+
+# --------------------------------------------------------------------------------------------
+# interrupted writes
+
+def _siblings(path: Path, what: str) -> list[Path]:
+    """Hidden work folders of write_store for ``path``: ``.<name>.<what>-<pid>-<tag>``."""
+    if not path.parent.is_dir():
+        return []
+    prefix = f".{path.name}.{what}-"
+    return sorted(p for p in path.parent.iterdir() if p.name.startswith(prefix) and p.is_dir())
+
+
+def _pid_of(work: Path) -> int | None:
+    rest = work.name.rsplit(".", 1)[-1].split("-")  # tmp-<pid>-<tag> (or tmp-<tag>: older code)
+    return int(rest[1]) if len(rest) == 3 and rest[1].isdigit() else None
+
+
+def _alive(pid: int | None) -> bool:
+    if pid is None or pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, not ours to signal
+        return True
+    return True
+
+
+def _only_store_files(work: Path) -> bool:
+    return all(p.name in _STORE_FILES and p.is_file() for p in work.iterdir())
+
+
+def recover_interrupted_write(path: str | os.PathLike) -> None:
+    """Finish or roll back what a killed `write_store` left next to ``path``.
+
+    A kill between the two renames of the swap leaves ``path`` missing, the previous store at
+    ``.<name>.old-*`` and the complete new one at ``.<name>.tmp-*``: the new one is renamed in
+    (complete = its manifest.json, written last, is there), else the old one is put back. Then
+    leftover work folders of dead processes are deleted, but only those holding nothing but
+    store files (nothing this tool did not write is removed).
+    """
+    path = Path(path)
+    tmps = [t for t in _siblings(path, "tmp") if not _alive(_pid_of(t))]
+    olds = _siblings(path, "old")
+    if not path.exists() and not path.is_symlink():
+        done = [t for t in tmps if (t / "manifest.json").is_file() and _only_store_files(t)]
+        if done:
+            log.warning("%s: finishing an interrupted write (renaming %s in)", path, done[-1].name)
+            os.replace(done[-1], path)
+            tmps.remove(done[-1])
+        elif olds:
+            log.warning("%s: rolling back an interrupted write (putting %s back)", path, olds[-1].name)
+            os.replace(olds[-1], path)
+            olds = olds[:-1]
+    for work in tmps + olds:
+        if _only_store_files(work):
+            log.info("removing %s, left by an interrupted write", work)
+            shutil.rmtree(work, ignore_errors=True)
+        else:
+            log.warning("%s: left as is (it holds files a store does not have)", work)
 
 
 # --------------------------------------------------------------------------------------------
@@ -175,8 +308,8 @@ def write_store(path: str | os.PathLike, *, name: str, skeleton: Skeleton, fps: 
     """Write a store folder atomically and return its path.
 
     Args:
-      path: target folder. If it exists it must be a store (manifest.json) or an empty folder;
-        it is replaced only once the new store is complete.
+      path: target folder. If it exists it must be a store this tool wrote or an empty folder
+        (`store_kind`); it is replaced only once the new store is complete.
       name: dataset name (manifest ``name``).
       skeleton: the one skeleton of every sequence, offsets in metres (``units == "m"``).
       fps: frame rate of every sequence (> 0).
@@ -190,7 +323,8 @@ def write_store(path: str | os.PathLike, *, name: str, skeleton: Skeleton, fps: 
 
     Raises:
       ValueError naming the sequence and problem for a bad sequence (shape, NaN/inf, duplicate
-      name, no sequences); StoreError when the target is an unrelated non-empty folder.
+      name, no sequences); StoreError, before any sequence is read, when the target is not a
+      store this tool wrote nor an empty folder.
     """
     path = Path(path)
     if not isinstance(skeleton, Skeleton):
@@ -201,14 +335,13 @@ def write_store(path: str | os.PathLike, *, name: str, skeleton: Skeleton, fps: 
     fps = float(fps)
     if not np.isfinite(fps) or fps <= 0:
         raise ValueError(f"write_store({path}): fps must be > 0, got {fps}")
-    if path.exists() and not (path.is_dir() and (is_store(path) or not any(path.iterdir()))):
-        raise StoreError(f"{path}: exists and is not a store (no manifest.json) nor an empty "
-                         "folder; refusing to replace it")
+    check_target(path, force=True)  # finishes an interrupted write; refuses a foreign folder
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    tag = uuid.uuid4().hex[:8]
+    tag = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp = path.parent / f".{path.name}.tmp-{tag}"
     tmp.mkdir()
+    _write_json(tmp / STORE_MARKER, {"format": FORMAT_NAME, "format_version": FORMAT_VERSION})
     J = skeleton.num_joints
     writers = []
     try:
@@ -325,7 +458,11 @@ class MotionStore:
         """Open and validate a store folder; raises StoreError naming the path and the problem."""
         path = Path(path)
         if not path.is_dir():
-            raise StoreError(f"{path}: no such store folder")
+            hint = ""
+            if _siblings(path, "tmp") or _siblings(path, "old"):
+                hint = ("; an interrupted prepare left its work next to it: run the prepare "
+                        "command again to finish it")
+            raise StoreError(f"{path}: no such store folder{hint}")
         manifest = _read_json(path / "manifest.json")
         if not isinstance(manifest, dict):
             raise StoreError(f"{path / 'manifest.json'}: expected a JSON object")
@@ -423,20 +560,35 @@ class MotionStore:
                 f"splits={ {k: v['num_frames'] for k, v in self.manifest['splits'].items()} })")
 
     # --- selection ---------------------------------------------------------------------------
-    def split_sequences(self, split: str, *, exclude_clips: Iterable[str] = (),
-                        clips: Iterable[str] | None = None) -> list[int]:
-        """Indices of the sequences of ``split``.
+    def split_sequences(self, split: str | Sequence[str], *, clips: Sequence[str] | None = None,
+                        exclude_clips: Sequence[str] = (),
+                        sequence_filter: Callable[[SequenceInfo], bool] | None = None) -> list[int]:
+        """Indices of the sequences of ``split`` (a name or several): the one sequence selection.
 
-        ``exclude_clips`` drops sequences cut from those source clips (``SequenceInfo.clip``), e.g.
-        ``store.split_sequences("train", exclude_clips=["test2.bvh"])`` for a model that never saw
-        test2.bvh; ``clips`` keeps only those clips. Raises StoreError for a split not in the store.
+        ``clips`` / ``exclude_clips`` are fnmatch patterns matched against a sequence's source clip
+        (`SequenceInfo.clip`) and its name: ``exclude_clips=["test2.bvh"]`` drops every sequence
+        cut from test2.bvh (a model that never saw it), ``clips`` keeps only matching ones (None =
+        all); ``sequence_filter`` is a further predicate on the SequenceInfo. Raises StoreError
+        naming the store for a split not in it, or when nothing is left.
         """
-        if split not in self.splits:
-            raise StoreError(f"{self.path}: no split {split!r} (splits: {list(self.splits)})")
-        excl = set(exclude_clips)
-        keep = None if clips is None else set(clips)
-        return [i for i, s in enumerate(self.sequences)
-                if s.split == split and s.clip not in excl and (keep is None or s.clip in keep)]
+        splits = [split] if isinstance(split, str) else list(split)
+        missing = [s for s in splits if s not in self.splits]
+        if missing:
+            name = f"split {missing[0]!r}" if len(missing) == 1 else f"splits {missing}"
+            raise StoreError(f"{self.path}: no {name} (splits: {list(self.splits)})")
+
+        def matches(seq: SequenceInfo, patterns) -> bool:
+            return any(fnmatch.fnmatchcase(k, p) for p in patterns for k in (seq.clip, seq.name))
+
+        out = [i for i, s in enumerate(self.sequences)
+               if s.split in splits and (clips is None or matches(s, clips))
+               and not (exclude_clips and matches(s, exclude_clips))
+               and (sequence_filter is None or sequence_filter(s))]
+        if not out:
+            raise StoreError(f"{self.path}: no sequences left in split(s) {splits} with clips="
+                             f"{None if clips is None else list(clips)}, "
+                             f"exclude_clips={list(exclude_clips)}")
+        return out
 
     def sequence_slice(self, i: int) -> slice:
         return self.sequences[i].slice

@@ -1,7 +1,9 @@
 """The grain training pipeline and the evaluation windows, on tiny stores."""
 import json
 import pickle
-from types import SimpleNamespace
+import tempfile
+import uuid
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +15,7 @@ from posebert_jax import representations as rep
 from posebert_jax.augment import AugmentConfig
 from posebert_jax.masking import MaskConfig
 from posebert_jax.skeleton import Skeleton
+from posebert_jax.store import MotionStore, write_store
 
 NAMES = ("Hips", "LeftUpLeg", "LeftLeg", "RightUpLeg", "RightLeg", "Spine", "Neck",
          "LeftShoulder", "LeftArm", "RightShoulder", "RightArm")
@@ -38,22 +41,18 @@ def make_sequences(lengths, splits, seed=0):
     return out
 
 
+_TMP = tempfile.TemporaryDirectory(prefix="posebert-test-data-")  # removed at exit
+
+
 def fake_store(lengths=(60, 40, 10), splits=("train", "train", "train"), seed=0):
-    """An in-memory object with the MotionStore attributes the pipeline reads."""
+    """A real (small) store on disk holding these sequences; ``.rotmats`` (F, J, 3, 3) are the
+    float32 rotations written to it, for the tests' references."""
     seqs = make_sequences(lengths, splits, seed)
-    sk = Skeleton(NAMES, PARENTS, OFFSETS)
-    infos, start = [], 0
-    for s in seqs:
-        n = len(s["rotmats"])
-        infos.append(SimpleNamespace(name=s["name"], start=start, length=n, split=s["split"],
-                                     meta={"clip": s["clip"]}, clip=s["clip"]))
-        start += n
-    R = np.concatenate([s["rotmats"] for s in seqs])
-    tr = np.concatenate([s["root_translation"] for s in seqs])
-    pos = npr.forward_kinematics(R, OFFSETS, PARENTS, tr)[1]
-    return SimpleNamespace(rotations=npr.rotmat_to_sixd(R), root_translation=tr, positions=pos,
-                           sequences=infos, skeleton=sk, manifest={"fps": 30.0}, path=None,
-                           rotmats=R)
+    path = write_store(Path(_TMP.name) / uuid.uuid4().hex, name="t", fps=30.0, source="test",
+                       skeleton=Skeleton(NAMES, PARENTS, OFFSETS), sequences=seqs)
+    st = MotionStore.open(path)
+    st.rotmats = np.concatenate([s["rotmats"] for s in seqs])
+    return st
 
 
 @pytest.fixture(scope="module")

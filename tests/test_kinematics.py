@@ -6,7 +6,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from posebert_jax import kinematics
-from posebert_jax.kinematics import FK_METHODS, rest_positions, tree_levels
+from posebert_jax.kinematics import FK_METHODS, tree_levels
+from posebert_jax.np_rotations import rest_positions
 
 # Jitted (one compile per tree/shape is much cheaper on this CPU than eager op-by-op calls);
 # test_bad_inputs_raise and test_jit_vmap_grad use the plain function.
@@ -98,7 +99,8 @@ def test_identity_pose_gives_cumulative_offsets():
         G, P = forward_kinematics(eye, off, parents, method=method)
         np.testing.assert_allclose(np.asarray(P), np.broadcast_to(want, (3, 10, 3)), atol=1e-5)
         np.testing.assert_allclose(np.asarray(G), eye, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(rest_positions(off, parents)), want, atol=1e-5)  # eager
+    # the data side's NumPy rest pose agrees with the JAX FK of the identity pose
+    np.testing.assert_allclose(rest_positions(off, parents), np.asarray(P[0]), atol=1e-5)
 
 
 def test_root_translation_shifts_everything_and_root_rotation_rotates():
@@ -194,17 +196,3 @@ def test_bad_inputs_raise():
         kinematics.forward_kinematics(R, np.zeros((3, 3)), (-1, 0, 1), np.zeros(2))
     with pytest.raises(ValueError, match="method"):
         kinematics.forward_kinematics(R, np.zeros((3, 3)), (-1, 0, 1), method="scan")
-
-
-def test_reexports_resolve_lazily():
-    import importlib.util
-    names = {"posebert_jax.body_model": ["BodyModel", "load_body_model", "lbs"],
-             "posebert_jax.mocap_io": ["Motion", "load_bvh", "load_asf_amc"]}
-    for module, attrs in names.items():
-        if importlib.util.find_spec(module) is None:
-            continue  # module not written yet
-        mod = importlib.import_module(module)
-        for a in attrs:
-            assert getattr(kinematics, a) is getattr(mod, a)
-    with pytest.raises(AttributeError):
-        kinematics.not_a_name  # noqa: B018

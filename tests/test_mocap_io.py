@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from posebert_jax.mocap_io import (MocapFormatError, MocapWarning, Motion, guess_units,
-                                   load_asf_amc, load_bvh, units_to_metres)
+from posebert_jax.asf import load_asf_amc
+from posebert_jax.bvh import load_bvh
+from posebert_jax.motion import MocapFormatError, MocapWarning, Motion, guess_units, units_to_metres
 
 
 # ------------------------------------------------------------------ independent references
