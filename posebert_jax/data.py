@@ -84,6 +84,8 @@ class DataConfig:
     window: int = 16
     representation: Literal["rotations", "keypoints3d", "keypoints3d+2d"] = "rotations"
     stride: int = 1                       # window start stride within a sequence
+    frame_step: int = 1                   # the model sees every k-th frame: store fps / k (the
+                                          # paper's fps ablation; evaluation runs the k phases)
     pad_short: bool = True                # sequences shorter than window: pad (True) or skip
     clips: tuple[str, ...] | None = None
     exclude_clips: tuple[str, ...] = ()
@@ -98,9 +100,9 @@ class DataConfig:
         if self.representation not in REPRESENTATIONS:
             raise ValueError(f"DataConfig.representation must be one of {REPRESENTATIONS}, got "
                              f"{self.representation!r}")
-        if self.window < 1 or self.stride < 1:
-            raise ValueError(f"DataConfig: window and stride must be >= 1, got {self.window}, "
-                             f"{self.stride}")
+        if self.window < 1 or self.stride < 1 or self.frame_step < 1:
+            raise ValueError(f"DataConfig: window, stride and frame_step must be >= 1, got "
+                             f"{self.window}, {self.stride}, {self.frame_step}")
 
     @property
     def use_camera(self) -> bool:
@@ -128,9 +130,9 @@ def no_augmentation(aug_cfg: AugmentConfig | None = None) -> AugmentConfig:
 # store access
 
 def _open_store(store):
+    """A store folder path, or an opened `MotionStore` (returned as is)."""
     if isinstance(store, (str, os.PathLike)):
         from posebert_jax.store import MotionStore
-    """A store folder path, or an opened `MotionStore` (returned as is)."""
         return MotionStore.open(Path(store).expanduser())
     return store
 
@@ -184,9 +186,9 @@ class WindowSource:
             n = int(store.sequences[i].length)
             if n < self.window and not pad_short:
                 continue
+            st = window_starts(n, self.window, int(stride))
             seq_idx.append(np.full(len(st), i))
             starts.append(st)
-            st = window_starts(n, self.window, int(stride))
         if not seq_idx:
             raise ValueError(f"{store.path}: split {split!r} has no sequence of at least "
                              f"{self.window} frames (pad_short=False)")
@@ -249,8 +251,10 @@ class WindowTransform:
     """
 
     def __init__(self, window: int, aug_cfg: AugmentConfig, mask_cfg: MaskConfig, *,
-                 num_joints: int, camera: bool = False, can_mirror: bool = True):
+                 num_joints: int, camera: bool = False, can_mirror: bool = True,
+                 frame_step: int = 1):
         self.T = int(window)
+        self.frame_step = int(frame_step)  # playback speed factor: every k-th frame
         self.J = int(num_joints)
         self.aug = aug_cfg
         self.mask_cfg = mask_cfg
@@ -262,12 +266,12 @@ class WindowTransform:
         T, a = self.T, self.aug
         if L < T:  # short sequence: as is, padded
             return 0.0, 1.0, L
-        speed = 1.0
+        speed = float(self.frame_step)
         if a.time_warp and rng.random() < a.time_warp_prob:
-            speed = math.exp(rng.uniform(math.log(a.speed_min), math.log(a.speed_max)))
-            speed = min(speed, (L - 1) / max(T - 1, 1))  # cannot play faster than the span allows
+            speed *= math.exp(rng.uniform(math.log(a.speed_min), math.log(a.speed_max)))
+        speed = min(speed, (L - 1) / max(T - 1, 1))  # cannot play faster than the span allows
         t0 = min(float(offset), (L - 1) - speed * (T - 1))
-        if speed == 1.0:
+        if speed == self.frame_step:
             t0 = float(int(round(t0)))  # stay on frames: exact copies
         return max(t0, 0.0), speed, T
 
@@ -450,10 +454,6 @@ class _PlainArrays:
         return {k: np.array(v) for k, v in batch.items()}
 
 
-def make_train_dataset(store, split: str | Sequence[str], *, window: int, batch_size: int,
-                       seed: int, data_cfg: DataConfig | None = None,
-                       mask_cfg: MaskConfig | None = None, aug_cfg: AugmentConfig | None = None,
-                       num_workers: int = 0,
 def _warn_if_all_padded(store, src: WindowSource, split) -> None:
     """A store whose every selected sequence is shorter than the window trains on padding only:
     say so (with the numbers) instead of training silently on mostly empty windows."""
@@ -466,6 +466,10 @@ def _warn_if_all_padded(store, src: WindowSource, split) -> None:
                     int(lengths.max()), src.window, 100 * pad)
 
 
+def make_train_dataset(store, split: str | Sequence[str], *, window: int, batch_size: int,
+                       seed: int, data_cfg: DataConfig | None = None,
+                       mask_cfg: MaskConfig | None = None, aug_cfg: AugmentConfig | None = None,
+                       num_workers: int = 0,
                        sequence_filter: Callable[[Any], bool] | None = None,
                        shard_index: int = 0, shard_count: int = 1):
     """The infinite training stream of batches (see the module docstring) as a grain IterDataset.
@@ -492,15 +496,15 @@ def _warn_if_all_padded(store, src: WindowSource, split) -> None:
         raise ValueError(f"make_train_dataset: batch_size must be >= 1, got {batch_size}")
     up = _up_axis(store, aug_cfg)
     camera = data_cfg.use_camera
-    context = int(math.ceil(aug_cfg.max_speed * (window - 1))) + 1
+    context = int(math.ceil(aug_cfg.max_speed * data_cfg.frame_step * (window - 1))) + 1
     src = WindowSource(store, split, window, stride=data_cfg.stride, pad_short=data_cfg.pad_short,
                        context=context, clips=data_cfg.clips, exclude_clips=data_cfg.exclude_clips,
                        sequence_filter=sequence_filter)
+    _warn_if_all_padded(store, src, split)
     sk = store.skeleton
     mirror_spec = _mirror_spec(store, aug_cfg, up)
     wt = WindowTransform(window, aug_cfg, mask_cfg, num_joints=sk.num_joints, camera=camera,
-                         can_mirror=mirror_spec is not None)
-    _warn_if_all_padded(store, src, split)
+                         can_mirror=mirror_spec is not None, frame_step=data_cfg.frame_step)
     enc = InputEncoder(data_cfg.representation, sk, focal=data_cfg.focal,
                        image_size=data_cfg.image_size)
     bt = BatchTransform(enc, mask_cfg, up_axis=up, mirror_spec=mirror_spec, camera=camera,

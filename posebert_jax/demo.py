@@ -23,7 +23,7 @@ import numpy as np
 from posebert_jax.config import apply_overrides, load_config, save_config
 from posebert_jax.evaluate import (DENOISE, FILL, evaluate_sequences, format_table,
                                    make_task_input, predict_sequence, split_rotmats)
-from posebert_jax.prepare import ensure_lafan
+from posebert_jax.sources.lafan import ensure_lafan
 from posebert_jax.representations import rotations_to_input
 from posebert_jax.train import train_and_evaluate
 

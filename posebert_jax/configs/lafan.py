@@ -18,7 +18,7 @@ from posebert_jax.config import CkptConfig, Config, OptimConfig, TrainConfig
 from posebert_jax.data import DataConfig
 from posebert_jax.masking import MaskConfig
 from posebert_jax.model import PoseBERTConfig
-from posebert_jax.prepare import default_data_dir
+from posebert_jax.sources.paths import default_data_dir
 
 
 def get_config() -> Config:
