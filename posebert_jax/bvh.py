@@ -337,6 +337,13 @@ def load_bvh(path, *, to_metres: bool = False, units: str | None = None,
     new_index = {old: new for new, old in enumerate(keep)}
     end_names = _end_site_names(nodes)
     names = tuple(end_names.get(i, nodes[i].name) for i in keep)
+    seen: dict[str, int] = {}
+    for i, nm in zip(keep, names):
+        if nm in seen:
+            raise MocapFormatError(path, f"joint name {nm!r} is used twice (first at line "
+                                   f"{nodes[seen[nm]].line}); joint names must be unique",
+                                   nodes[i].line)
+        seen[nm] = i
     parents = tuple(-1 if nodes[i].parent < 0 else new_index[nodes[i].parent] for i in keep)
     offsets = np.stack([nodes[i].offset for i in keep]).astype(np.float64)
 

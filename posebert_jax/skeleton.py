@@ -26,6 +26,9 @@ class Skeleton:
             raise ValueError(
                 f"Skeleton: {len(names)} names, {len(parents)} parents and offsets of shape "
                 f"{offsets.shape} do not describe the same J joints (expected offsets (J, 3))")
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:  # names identify joints (mirror pairs, canonical frames, BVH export): one each
+            raise ValueError(f"Skeleton: duplicate joint names {dup}")
         for j, p in enumerate(parents):
             if not (p == -1 and j == 0) and not (0 <= p < j):
                 raise ValueError(f"Skeleton: joint {j} ({names[j]!r}) has parent {p}; parents must "

@@ -204,7 +204,7 @@ def store_kind(path: str | os.PathLike) -> tuple[str, str]:
         return "foreign", f"{path} is not a store: it holds files a store does not have: {shown}"
     ours, why = _written_by_us(path)
     if not ours:
-        return "foreign", f"{path} is not a posebert-jax store: {why}"
+        return "foreign", f"{path} is not a store: {why}"
     try:
         MotionStore.open(path)
     except StoreError as e:
