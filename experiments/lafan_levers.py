@@ -1,11 +1,13 @@
 """Study: which levers make PoseBERT generalise from minutes of LAFAN1 MoCap.
 
-    python experiments/lafan_levers.py --out runs/levers [--only NAME ...] [--steps 1200]
+    posebert-jax sweep experiments/lafan_levers.py [--only paper_from_input ...] [--jobs N]
+    posebert-jax sweep experiments/lafan_levers.py --print-commands
 
 Each variant = the `lafan` preset + overrides, trained for the same number of steps on the
-train split, early-stopped on val, then scored on the held-out test split (denoise with
-0.05 rad noise, fill 30% dropped frames; MPJPE mm). Prints a table and writes results.json.
-Finished variants are skipped on a rerun (their work dirs are reused), so the study resumes.
+train split, best checkpoint by val, then scored on the held-out test split (denoise with
+0.05 rad noise, fill 30% dropped frames; MPJPE mm). The runner writes results.md / .csv;
+finished variants are skipped on a rerun, interrupted ones resume. (Work dirs are named after
+the overrides, hashed since they are long; `--only` also takes the variant names below.)
 
 Measured on a shared 2-core CPU (1200 steps, B=32, T=16; input 48.6 / 11.7, Savitzky-Golay
 24.9 / 12.4; ms/step includes validation and other jobs on the machine):
@@ -28,16 +30,6 @@ Measured on a shared 2-core CPU (1200 steps, B=32, T=16; input 48.6 / 11.7, Savi
 At 1200 steps nothing overfits yet, so augmentation shows no effect here; the demo trains the
 preset for 5000 steps (best validation step near the end, see its report).
 """
-from __future__ import annotations
-
-import argparse
-import json
-from pathlib import Path
-
-from posebert_jax.config import apply_overrides, load_config
-from posebert_jax.evaluate import evaluate_workdir
-from posebert_jax.train import train_and_evaluate
-
 # The starting point: the paper's recipe (12.5% average block masking, 0.05 rad noise on every
 # window, 10% random poses, rotation loss only) on a D=256 model that regresses from its input
 # (the design notes' measured lever), masked frames copied from the nearest visible one.
@@ -76,36 +68,19 @@ VARIANTS: dict[str, list[str]] = {
 }
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="runs/levers")
-    p.add_argument("--only", nargs="*", default=None, choices=list(VARIANTS))
-    p.add_argument("--steps", type=int, default=1200)
-    p.add_argument("--store", default=None, help="LAFAN1 store (default: the preset's)")
-    p.add_argument("--set", dest="overrides", nargs="*", default=[], help="applied to every variant")
-    a = p.parse_args()
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    results_path = out / "results.json"
-    results = json.loads(results_path.read_text()) if results_path.exists() else {}
-    for name in a.only or VARIANTS:
-        base = [f"train.steps={a.steps}", "train.eval_every=200", "train.time_limit_s=0", *a.overrides]
-        if a.store:
-            base.append(f"data.store={a.store!r}")
-        cfg = apply_overrides(load_config("lafan"), base + VARIANTS[name])
-        res = train_and_evaluate(cfg, out / name, progress=False)
-        scores = evaluate_workdir(out / name)
-        results[name] = {"overrides": VARIANTS[name], "steps": res["steps"],
-                         "best_step": res["best_step"], "ms_per_step": res["ms_per_step"],
-                         **{k: {m: v[m]["mpjpe"] for m in ("input", "savgol", "posebert")}
-                            for k, v in scores.items()}}
-        results_path.write_text(json.dumps(results, indent=2))
-        r = results[name]
-        print(f"{name:<22} denoise {r['test_denoise']['posebert']:6.1f} (SG {r['test_denoise']['savgol']:.1f})"
-              f"  fill {r['test_fill']['posebert']:6.1f} (input {r['test_fill']['input']:.1f}, "
-              f"SG {r['test_fill']['savgol']:.1f})  best step {r['best_step']}, "
-              f"{r['ms_per_step']:.0f} ms/step", flush=True)
+BASE = "lafan"
+FIXED = {"train.steps": 1200, "train.eval_every": 200, "train.time_limit_s": 0.0}
 
 
-if __name__ == "__main__":
-    main()
+def _as_dict(overrides: list[str]) -> dict:
+    """["k=v", ...] -> {k: v} as --set parses them (a later repeat of a key wins, as there)."""
+    from posebert_jax.config import _parse_value
+    return {k: _parse_value(v) for k, _, v in (o.partition("=") for o in overrides)}
+
+
+def get_sweep() -> list[dict]:
+    return [_as_dict(v) for v in VARIANTS.values()]
+
+
+def label(point: dict) -> str:
+    return next(name for name, v in VARIANTS.items() if _as_dict(v) == point)

@@ -83,7 +83,7 @@ __all__ = [
 ]
 
 _FILE = "posebert_jax/model.py"
-_POS_ENCODINGS = ("learned", "sine")
+_POS_ENCODINGS = ("learned", "sine", "none")
 _INIT_FROM = ("mean", "input")
 _INIT_FILLS = ("nearest", "linear")
 _DTYPES = ("float32", "bfloat16", "float16")
@@ -113,7 +113,7 @@ class PoseBERTConfig:
         (also the regressor's hidden size, as in the official code).
     dropout: rate for every dropout site (attention output, feed-forward, regressor hidden).
     max_len: rows of the learned PE table (sequence length T must be <= max_len).
-    pos_encoding: "learned" (paper) or "sine" (fixed sinusoids, the paper's ablation).
+    pos_encoding: "learned" (paper), "sine" (fixed sinusoids) or "none" (the paper's ablation).
     share_regressor: one regressor for all layers (paper) or one per layer.
     regressor_iters: regressor applications after each layer (paper: 1).
     regressor_at_end: ablation -- transformer first, then `regressor_iters` iterations at the end.
@@ -541,10 +541,10 @@ class PoseBERT(nnx.Module):
         x = self.embed(inputs)
         x = jnp.where(visible[..., None], x, self.mask_token[...].astype(x.dtype))
         if cfg.pos_encoding == "learned":
-            pe = self.pos_embedding[:, :T]
-        else:
-            pe = jnp.asarray(sine_positional_encoding(T, cfg.dim))[None]
-        x = x + pe.astype(x.dtype)
+            x = x + self.pos_embedding[:, :T].astype(x.dtype)
+        elif cfg.pos_encoding == "sine":
+            x = x + jnp.asarray(sine_positional_encoding(T, cfg.dim), x.dtype)[None]
+        # "none": the paper's ablation, no positional information at all
         rough = None
         if cfg.noise_conditioning:
             rough = window_roughness(inputs[..., :cfg.output_dim], visible)    # (B,)

@@ -1,0 +1,30 @@
+"""Ablation: width D of the transformer (128 / 256 / 512 / 1024 channels).
+
+    posebert-jax sweep experiments/ablation_width.py [--jobs N] [--steps 1200]
+
+Measures: the `lafan` preset with D channels, 4 heads of D/4, feed-forward (and regressor)
+hidden size 2D (the preset's proportions; it is the D=128 point), scored on the test split
+(denoise / fill MPJPE mm). D=1024 is ~40x the preset's compute per step: slow on a CPU.
+
+Paper (Table "Ablation on the PoseBERT hyperparameters", PA-MPJPE mm on 3DPW / MPI-INF-3DHP /
+MuPoTS-3D, L=4, AMASS): D=128 55.6 / 69.4 / 82.0, D=256 53.7 / 64.0 / 80.4, D=512 53.2 / 63.8 /
+79.9, D=1024 53.4 / 62.9 / 79.9: gains up to 512, then flat.
+"""
+BASE = "lafan"
+FIXED = {"train.steps": 1200, "train.eval_every": 200, "ckpt.every": 400}
+AXIS = "model.dim"
+
+
+def get_sweep() -> list[dict]:
+    return [{"model.dim": d, "model.num_heads": 4, "model.head_dim": d // 4, "model.mlp_dim": 2 * d}
+            for d in (128, 256, 512, 1024)]
+
+
+def label(point: dict) -> str:
+    return f"D={point['model.dim']}"
+
+
+PAPER = {"D=128": {"3DPW": 55.6, "3DHP": 69.4, "MuPoTS": 82.0},
+         "D=256": {"3DPW": 53.7, "3DHP": 64.0, "MuPoTS": 80.4},
+         "D=512": {"3DPW": 53.2, "3DHP": 63.8, "MuPoTS": 79.9},
+         "D=1024": {"3DPW": 53.4, "3DHP": 62.9, "MuPoTS": 79.9}}
