@@ -2,7 +2,7 @@
 and placement in front of the camera. Pure vectorised NumPy (no per-frame loops).
 
 Why: our real MoCap is minutes, not AMASS's 40+ hours, and a PoseBERT trained on one LAFAN1 clip
-memorises it (measured in the design notes). Every augmentation below produces another physically valid
+memorises it. Every augmentation below produces another physically valid
 motion of the same skeleton, so they multiply the data at no labelling cost; they are on by
 default.
 
@@ -41,11 +41,11 @@ from typing import Sequence
 
 import numpy as np
 
-from posebert_jax.np_rotations import axis_angle_rotmat, slerp_rotmat
+from posebert_jax.np_rotations import axis_angle_rotmat
 from posebert_jax.representations import DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE
 
 __all__ = ["AugmentConfig", "AXES", "mirror_pairs", "MirrorSpec", "mirror", "yaw_rotate",
-           "random_yaw", "time_warp", "warp_indices", "interpolate_frames", "time_reverse", "camera_rotation", "place_in_camera",
+           "warp_indices", "time_reverse", "camera_rotation", "place_in_camera",
            "random_camera_placement", "rigid_transform"]
 
 AXES = {"x": 0, "y": 1, "z": 2}
@@ -126,13 +126,6 @@ def yaw_rotate(rotmats: np.ndarray, root: np.ndarray, root_offset: np.ndarray, a
     pivot[..., up] = 0.0  # a vertical axis: only the horizontal position of the pivot matters
     d = pivot - np.einsum("...ab,...b->...a", Q, pivot)
     return rigid_transform(rotmats, root, root_offset, Q, d)
-
-
-def random_yaw(rng: np.random.Generator, rotmats, root, root_offset, *, range_deg: float = 180.0,
-               up_axis: str = "y"):
-    """`yaw_rotate` by an angle ~ U[-range_deg, range_deg] degrees (one per window)."""
-    angle = np.deg2rad(rng.uniform(-range_deg, range_deg, size=np.shape(root)[:-2]))
-    return yaw_rotate(rotmats, root, root_offset, angle, up_axis)
 
 
 # ============================================================================================
@@ -271,30 +264,6 @@ def warp_indices(T: int, speed: float, start: float, N: int
     i0 = np.floor(times).astype(np.int64)
     i1 = np.minimum(i0 + 1, N - 1)
     return i0, i1, (times - i0).astype(np.float32)
-
-
-def interpolate_frames(R0: np.ndarray, R1: np.ndarray, root0: np.ndarray, root1: np.ndarray,
-                       w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotations slerp(R0, R1, w) (..., T, J, 3, 3) and roots lerp (..., T, 3), w (..., T)."""
-    w = np.asarray(w, np.float32)
-    if not np.any(w):
-        return np.asarray(R0, np.float32), np.asarray(root0, np.float32)
-    R = slerp_rotmat(R0, R1, np.broadcast_to(w[..., None], np.shape(R0)[:-2]))
-    t = root0 + w[..., None] * (np.asarray(root1) - root0)
-    return R.astype(np.float32), t.astype(np.float32)
-
-
-def time_warp(rotmats: np.ndarray, root: np.ndarray, speed: float, T: int, start: float = 0.0
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """Resample a source window at ``speed``: frames at times ``start + speed * t``, t < T.
-
-    rotmats (N, J, 3, 3) and root (N, 3) with N >= start + speed * (T - 1) + 1 (times are
-    clipped to the last frame); rotations by slerp between the two neighbouring frames, root by
-    linear interpolation. speed 1 at an integer start copies frames exactly.
-    """
-    rotmats, root = np.asarray(rotmats), np.asarray(root)
-    i0, i1, w = warp_indices(T, speed, start, rotmats.shape[0])
-    return interpolate_frames(rotmats[i0], rotmats[i1], root[i0], root[i1], w)
 
 
 def time_reverse(x: np.ndarray, num_valid: int | None = None) -> np.ndarray:

@@ -23,7 +23,7 @@ import numpy as np
 from posebert_jax.np_rotations import rotvec_to_rotmat
 
 __all__ = ["MaskConfig", "sample_mask", "rotation_noise", "perturb_random_joints",
-           "replace_with_other_sequence", "keypoint_noise", "perturb_window",
+           "replace_with_other_sequence", "keypoint_noise",
            "sample_rotation_noise", "sample_joint_perturbation", "apply_rotation_noise",
            "sample_window_perturbation"]
 
@@ -201,7 +201,7 @@ def sample_window_perturbation(rng: np.random.Generator, T: int, J: int, num_val
     Returns (eps (T, J, 3) float32 axis-angle: Gaussian noise plus the sparse random-joint
     perturbation, whichever are on; mask (T,) float32 drawn over the first ``num_valid`` real
     frames, 0 on the padding). The pipeline applies ``R @ exp(eps)`` vectorised over the batch
-    (`apply_rotation_noise`); `perturb_window` does both for one window.
+    (`apply_rotation_noise`).
     """
     eps = np.zeros((T, J, 3), np.float32)
     if cfg.noise and cfg.noise_std > 0 and (cfg.noise_prob >= 1.0 or rng.random() < cfg.noise_prob):
@@ -217,17 +217,3 @@ def sample_window_perturbation(rng: np.random.Generator, T: int, J: int, num_val
     else:
         mask[:num_valid] = 1.0
     return eps, mask
-
-
-def perturb_window(rng: np.random.Generator, rotmats: np.ndarray, num_valid: int,
-                   cfg: MaskConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Per-window perturbations of one clean window rotmats (T, J, 3, 3).
-
-    Returns (perturbed rotmats (T, J, 3, 3) float32 -- a new array, mask (T,) float32). Only the
-    first ``num_valid`` frames are real: the mask is drawn over them and the padding is 0.
-    Noise and random-joint perturbation compose as ``R @ exp(eps_noise + eps_joints)``.
-    Batch-level `replace_with_other_sequence` and keypoint noise are applied later, per batch.
-    """
-    T, J = rotmats.shape[:2]
-    eps, mask = sample_window_perturbation(rng, T, J, num_valid, cfg)
-    return apply_rotation_noise(rotmats, eps), mask

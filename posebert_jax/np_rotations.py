@@ -79,18 +79,22 @@ def rotvec_to_rotmat(v: np.ndarray) -> np.ndarray:
     return R.reshape(*v.shape[:-1], 3, 3).astype(v.dtype, copy=False)
 
 
-def axis_angle_rotmat(angle: np.ndarray, axis: int) -> np.ndarray:
-    """Rotations (..., 3, 3) float32 by ``angle`` (...) radians about coordinate axis 0, 1 or 2."""
-    angle = np.asarray(angle, dtype=np.float32)
+def _axis_rotmat(angle: np.ndarray, axis: int) -> np.ndarray:
+    """Elementary rotations (..., 3, 3) about coordinate axis 0, 1 or 2, in ``angle``'s dtype."""
     c, s = np.cos(angle), np.sin(angle)
     i, j = [(1, 2), (2, 0), (0, 1)][axis]  # the plane that rotates (right-handed)
-    R = np.zeros((*angle.shape, 3, 3), np.float32)
+    R = np.zeros((*angle.shape, 3, 3), angle.dtype)
     R[..., axis, axis] = 1.0
     R[..., i, i] = c
     R[..., j, j] = c
     R[..., i, j] = -s
     R[..., j, i] = s
     return R
+
+
+def axis_angle_rotmat(angle: np.ndarray, axis: int) -> np.ndarray:
+    """Rotations (..., 3, 3) float32 by ``angle`` (...) radians about coordinate axis 0, 1 or 2."""
+    return _axis_rotmat(np.asarray(angle, dtype=np.float32), axis)
 
 
 def euler_to_rotmat(angles: np.ndarray, order: str, degrees: bool = True) -> np.ndarray:
@@ -113,19 +117,7 @@ def euler_to_rotmat(angles: np.ndarray, order: str, degrees: bool = True) -> np.
                          f"for order {order!r}, got {a.shape}")
     if degrees:
         a = np.deg2rad(a)
-    mats = []
-    for i, c in enumerate(order.lower()):
-        axis = "xyz".index(c)
-        x = a[..., i]
-        cs, sn = np.cos(x), np.sin(x)
-        j, k = [(1, 2), (2, 0), (0, 1)][axis]  # the plane that rotates (right-handed)
-        R = np.zeros(x.shape + (3, 3), a.dtype)
-        R[..., axis, axis] = 1.0
-        R[..., j, j] = cs
-        R[..., k, k] = cs
-        R[..., j, k] = -sn
-        R[..., k, j] = sn
-        mats.append(R)
+    mats = [_axis_rotmat(a[..., i], "xyz".index(c)) for i, c in enumerate(order.lower())]
     if order.islower():
         mats = mats[::-1]
     R = mats[0]

@@ -33,7 +33,7 @@ __all__ = [
     "euler_to_rotmat", "rotmat_to_euler", "axis_rotmat",
     "geodesic_distance", "rotation_angle",
     "quat_slerp", "slerp_rotmat",
-    "skew", "orthonormalize",
+    "skew",
 ]
 
 # Below this squared angle, sin/cos ratios use Taylor series. With the terms kept, the
@@ -254,11 +254,6 @@ def sixd_to_rotmat(x):
     b2 = _normalize(a2 - jnp.sum(b1 * a2, axis=-1, keepdims=True) * b1, eps)
     b3 = jnp.cross(b1, b2)
     return jnp.stack([b1, b2, b3], axis=-1)
-
-
-def orthonormalize(R):
-    """Project near-rotation matrices (..., 3, 3) to SO(3) via Gram-Schmidt on their 6D part."""
-    return sixd_to_rotmat(rotmat_to_sixd(R))
 
 
 # ----------------------------------------------------------------------------- Euler

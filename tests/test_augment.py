@@ -5,6 +5,7 @@ from scipy.spatial.transform import Rotation as Rot
 from scipy.spatial.transform import Slerp
 
 from posebert_jax import augment as A
+from posebert_jax import np_rotations as npr
 from posebert_jax import representations as rep
 from posebert_jax.skeleton import SMPL_JOINT_NAMES, SMPL_PARENTS
 from motion_fixtures import ref_fk
@@ -110,21 +111,31 @@ def test_yaw_rotates_about_the_vertical_through_the_first_root():
 
 
 def test_time_warp_speeds():
+    """warp_indices + slerp (what WindowTransform / BatchTransform do) against SciPy's Slerp."""
     J, N = 4, 40
     R = Rot.from_rotvec(np.cumsum(np.random.default_rng(0).normal(size=(N, J, 3)) * 0.1, 0)
                         .reshape(-1, 3)).as_matrix().reshape(N, J, 3, 3).astype(np.float32)
     t = np.random.default_rng(1).normal(size=(N, 3)).astype(np.float32)
-    R1, t1 = A.time_warp(R, t, 1.0, 16, start=3)   # speed 1 is the identity (exact)
+
+    def warp(speed, T, start=0.0):
+        i0, i1, w = A.warp_indices(T, speed, start, N)
+        Rw = npr.slerp_rotmat(R[i0], R[i1], np.broadcast_to(w[:, None], (T, J)))
+        return Rw, t[i0] + w[:, None] * (t[i1] - t[i0]), w
+
+    R1, t1, w1 = warp(1.0, 16, start=3)   # speed 1 at an integer start copies frames exactly
+    assert not w1.any()
     np.testing.assert_array_equal(R1, R[3:19])
     np.testing.assert_array_equal(t1, t[3:19])
-    R2, t2 = A.time_warp(R, t, 2.0, 16)           # speed 2: every other frame
+    R2, t2, _ = warp(2.0, 16)              # speed 2: every other frame
     np.testing.assert_allclose(R2, R[0:32:2], atol=1e-6)
     np.testing.assert_allclose(t2, t[0:32:2], atol=1e-6)
-    Rh, th = A.time_warp(R, t, 0.5, 16)           # speed 0.5: odd frames are midpoints
+    Rh, th, _ = warp(0.5, 16)              # speed 0.5: odd frames are midpoints
     for j in range(J):
         s = Slerp(np.arange(N), Rot.from_matrix(R[:, j].astype(np.float64)))
         np.testing.assert_allclose(Rh[:, j], s(0.5 * np.arange(16)).as_matrix(), atol=1e-5)
     np.testing.assert_allclose(th[1], 0.5 * (t[0] + t[1]), atol=1e-6)
+    i0, i1, w = A.warp_indices(8, 3.0, 30.0, N)  # times past the end are clipped to frame N-1
+    assert i0[-1] == i1[-1] == N - 1 and w[-1] == 0
 
 
 def test_time_reverse():

@@ -51,9 +51,13 @@ def test_block_masks_are_contiguous_runs():
                                                block_len=(2, 8)))) <= 2
 
 
-def test_mask_deterministic_for_a_seed():
+def test_mask_deterministic_for_a_seed_and_random_across_seeds():
     a = [M.sample_mask(np.random.default_rng(5), 16, 0, 0.5) for _ in range(3)]
     assert all(np.array_equal(a[0], x) for x in a)
+    # ... and not a constant: 40 seeds give many different masks, each frame masked sometimes
+    masks = np.stack([M.sample_mask(np.random.default_rng(s), 16, 0.25, 0.5) for s in range(40)])
+    assert len({m.tobytes() for m in masks}) > 30
+    assert (masks == 0).any(0).all() and (masks == 1).any(0).all()
 
 
 def test_rotation_noise_statistics_and_input_untouched():
@@ -111,17 +115,14 @@ def test_keypoint_noise():
     assert not p.any()
 
 
-def test_perturb_window_padding_and_config():
+def test_window_perturbation_padding_and_config():
     rng = np.random.default_rng(5)
-    R = Rot.random(16 * 5, random_state=1).as_matrix().astype(np.float32).reshape(16, 5, 3, 3)
-    R0 = R.copy()
-    cfg = M.MaskConfig(mask_lower=0.5, mask_upper=0.5, joint_perturb=True)
-    x, mask = M.perturb_window(rng, R, 10, cfg)
-    np.testing.assert_array_equal(R, R0)
-    assert mask[10:].sum() == 0 and mask[:10].sum() == 5
-    assert not np.allclose(x, R)
-    x, mask = M.perturb_window(rng, R, 16, M.MaskConfig(mask=False, noise=False))
-    np.testing.assert_array_equal(x, R)
-    assert mask.sum() == 16
+    cfg = M.MaskConfig(mask_lower=0.5, mask_upper=0.5, joint_perturb=True, noise_prob=1.0)
+    eps, mask = M.sample_window_perturbation(rng, 16, 5, 10, cfg)
+    assert eps.shape == (16, 5, 3) and eps.dtype == mask.dtype == np.float32
+    assert mask[10:].sum() == 0 and mask[:10].sum() == 5  # half of the 10 real frames, no padding
+    assert np.abs(eps).max() > 0  # noise + joint perturbation are drawn
+    eps, mask = M.sample_window_perturbation(rng, 16, 5, 16, M.MaskConfig(mask=False, noise=False))
+    assert not eps.any() and mask.sum() == 16
     with pytest.raises(ValueError):
         M.MaskConfig(mask_lower=0.5, mask_upper=0.2)

@@ -170,3 +170,28 @@ def test_forward_kinematics_matches_jax_kinematics():
     np.testing.assert_allclose(p0[..., 0, :], np.broadcast_to(offsets[0], (2, 5, 3)), atol=0)
     assert npr.forward_kinematics(R.astype(np.float64), offsets, parents, root)[1].dtype == \
         np.float64
+
+
+# ---------------------------------------------------------------------------------- Euler, rest
+@pytest.mark.parametrize("order", ["ZXY", "XYZ", "zyx", "xzy", "ZX", "yz", "Y", "x"])
+def test_euler_against_scipy_and_the_jax_twin(order):
+    ang = np.random.default_rng(7).uniform(-180, 180, (64, len(order)))
+    R = npr.euler_to_rotmat(ang, order)  # uppercase intrinsic, lowercase extrinsic (SciPy's)
+    np.testing.assert_allclose(R, Rot.from_euler(order, ang, degrees=True).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(npr.euler_to_rotmat(np.deg2rad(ang), order, degrees=False), R,
+                               atol=1e-12)
+    assert npr.euler_to_rotmat(ang.astype(np.float32), order).dtype == np.float32
+    np.testing.assert_allclose(npr.euler_to_rotmat(ang.astype(np.float32), order),
+                               np.asarray(jrot.euler_to_rotmat(ang.astype(np.float32), order)),
+                               atol=1e-5)
+    with pytest.raises(ValueError, match="order"):
+        npr.euler_to_rotmat(ang, "XyZ")
+    with pytest.raises(ValueError, match="shape"):
+        npr.euler_to_rotmat(ang[:, :1], "XYZ")
+
+
+def test_rest_positions_by_hand():
+    # a chain 0 -> 1 -> 2 plus a branch 0 -> 3: positions are the offsets summed to the root
+    off = np.array([[1.0, 0, 0], [0, 2, 0], [0, 0, 3], [-1, -1, 0]])
+    np.testing.assert_array_equal(npr.rest_positions(off, (-1, 0, 1, 0)),
+                                  [[1, 0, 0], [1, 2, 0], [1, 2, 3], [0, -1, 0]])
