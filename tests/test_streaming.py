@@ -1,0 +1,88 @@
+"""Streaming refinement equals the offline model on each window's last (and future) frame."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from posebert_jax.model import PoseBERTConfig, build_model
+from posebert_jax.streaming import StreamingRefiner
+
+J, T = 3, 8
+
+
+def _model(arch):
+    cfg = PoseBERTConfig(input_dim=6 * J, num_joints=J, dim=16, depth=2, num_heads=2, head_dim=8,
+                         mlp_dim=32, dropout=0.0, max_len=16, init_from="input",
+                         init_fill="linear", arch=arch)
+    graphdef, params = nnx.split(build_model(cfg, nnx.Rngs(0)))
+
+    def apply_fn(p, inputs, mask):
+        return nnx.merge(graphdef, p)(inputs, mask)
+    return apply_fn, params
+
+
+def _rotations(n, seed=0):
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(seed)
+    rv = np.cumsum(rng.normal(0, 0.1, (n, J, 3)), 0)
+    return Rotation.from_rotvec(rv.reshape(-1, 3)).as_matrix().reshape(n, J, 3, 3).astype(np.float32)
+
+
+@pytest.mark.parametrize("arch,horizon", [("posebert", 0), ("posebert", 3), ("bigru", 2)])
+def test_stream_equals_offline_windows(arch, horizon):
+    apply_fn, params = _model(arch)
+    stream = StreamingRefiner(apply_fn, params, window=T, input_dim=6 * J, num_joints=J,
+                              horizon=horizon)
+    n = 20
+    R = _rotations(n)
+    missing = {4, 5, 11, 17}
+    offline = jax.jit(apply_fn)
+    n_obs = T - horizon
+    x_all = R[:, :, :, :2].reshape(n, 6 * J)
+    for t in range(n):
+        cur, fut = stream.push(None if t in missing else R[t])
+        # The offline window: the last n_obs frames (masked padding before the start), then
+        # `horizon` mask tokens.
+        lo = t - n_obs + 1
+        x = np.zeros((T, 6 * J), np.float32)
+        m = np.zeros(T, np.float32)
+        for k in range(n_obs):
+            s = lo + k
+            if s >= 0 and s not in missing:
+                x[k], m[k] = x_all[s], 1.0
+        out = np.asarray(offline(params, jnp.asarray(x[None]), jnp.asarray(m[None]))["rotmats"][0])
+        np.testing.assert_allclose(cur, out[T - 1 - horizon], atol=2e-5, err_msg=f"t={t}")
+        if horizon:
+            np.testing.assert_allclose(fut, out[T - 1], atol=2e-5, err_msg=f"t={t}")
+        else:
+            assert fut is None
+    # reset forgets the past: the first push again equals a window holding one frame.
+    stream.reset()
+    cur, _ = stream.push(R[0])
+    x = np.zeros((T, 6 * J), np.float32)
+    m = np.zeros(T, np.float32)
+    x[n_obs - 1], m[n_obs - 1] = x_all[0], 1.0
+    out = np.asarray(offline(params, jnp.asarray(x[None]), jnp.asarray(m[None]))["rotmats"][0])
+    np.testing.assert_allclose(cur, out[T - 1 - horizon], atol=2e-5)
+
+
+def test_stream_compiles_once_and_rejects_bad_frames():
+    apply_fn, params = _model("posebert")
+    calls = []
+
+    def counting(p, i, m):
+        calls.append(1)  # runs only while tracing
+        return apply_fn(p, i, m)
+    stream = StreamingRefiner(counting, params, window=T, input_dim=6 * J, num_joints=J)
+    R = _rotations(12)
+    for t in range(12):
+        stream.push(R[t] if t % 3 else None)
+    nan = R[0].copy()
+    nan[0, 0, 0] = np.nan
+    stream.push(nan)  # NaN = missing, same compiled step
+    assert len(calls) == 1
+    with pytest.raises(ValueError, match=r"\(3, 3, 3\)"):
+        stream.push(np.zeros((J + 1, 3, 3)))
+    with pytest.raises(ValueError, match="horizon"):
+        StreamingRefiner(apply_fn, params, window=T, input_dim=6 * J, num_joints=J, horizon=T)
