@@ -85,7 +85,7 @@ def test_pickles_by_path(tmp_path):
 
 
 def test_streams_a_generator_and_long_sequences(tmp_path, monkeypatch):
-    monkeypatch.setattr(store_mod, "_FK_CHUNK", 4)  # several FK chunks + padding of the tail
+    monkeypatch.setattr(store_mod, "_FK_CHUNK", 4)  # several FK chunks, the last one short
     seqs = [_seq("long", "train", 11, 3)]
     path = write_store(tmp_path / "g", name="g", skeleton=SKEL, fps=10,
                        sequences=(s for s in seqs), source="gen")

@@ -59,6 +59,10 @@ def fetch_sdist(pkg: str, version: str, cache_dir: str | os.PathLike | None = No
             tail = "\n".join((res.stderr or res.stdout or "").strip().splitlines()[-6:])
             raise FetchError(_fetch_hint(pkg, version, sdists,
                                          f"pip download failed (exit {res.returncode}):\n{tail}"))
+    if dest.exists():  # never a half-extracted folder (the rename below is atomic): not ours
+        raise FetchError(f"{dest} exists without the .complete marker this tool writes; move it "
+                         "away and retry (nothing was deleted)")
+    _remove_dead_extractions(dest)
     tmp = dest.parent / f".{dest.name}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -67,13 +71,33 @@ def fetch_sdist(pkg: str, version: str, cache_dir: str | os.PathLike | None = No
         if count == 0:
             raise FetchError(f"{archive}: no motion files ({', '.join(MOTION_SUFFIXES)}) inside")
         (tmp / ".complete").write_text(f"{archive.name}\n{count} files\n")
-        shutil.rmtree(dest, ignore_errors=True)
         os.replace(tmp, dest)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     log.info("extracted %d motion files of %s into %s", count, archive.name, dest)
     return dest
+
+
+def _remove_dead_extractions(dest: Path) -> None:
+    """Delete ``.<dest>.tmp-<pid>`` folders left by killed extractions (their process is gone),
+    when they hold only motion files (what the extraction writes)."""
+    if not dest.parent.is_dir():
+        return
+    for tmp in dest.parent.glob(f".{dest.name}.tmp-*"):
+        pid = tmp.name.rsplit("-", 1)[-1]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # still running
+        except ProcessLookupError:
+            pass
+        except OSError:
+            continue
+        files = [p for p in tmp.rglob("*") if p.is_file()]
+        if all(p.name == ".complete" or p.name.lower().endswith(MOTION_SUFFIXES) for p in files):
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _fetch_hint(pkg, version, sdists, why) -> str:
