@@ -21,11 +21,13 @@ import scipy.ndimage
 import scipy.signal
 from scipy.spatial.transform import Rotation
 
-from posebert_jax.np_rotations import rotmat_to_sixd, sixd_to_rotmat
+from posebert_jax.np_rotations import rotmat_to_sixd, sixd_to_rotmat, slerp_rotmat
 
 __all__ = [
     "nearest_visible_index",
     "fill_nearest",
+    "fill_linear",
+    "fill_slerp",
     "savgol_baseline",
     "median_filter_baseline",
     "hold_last",
@@ -102,6 +104,60 @@ def fill_nearest(x, mask, *, axis: int = 0) -> np.ndarray:
     ax = _time_axis(x.ndim, axis, 0, "fill_nearest")
     vis = _visible(mask, x.shape[: ax + 1], "fill_nearest")
     return _gather_time(x, nearest_visible_index(vis), ax)
+
+
+def _bracket(vis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per frame: visible neighbours ``a <= t <= b`` and the fraction ``w = (t-a)/(b-a)``.
+
+    Before the first / after the last visible frame both neighbours are that frame (w = 0):
+    the ends are held, not extrapolated. Visible frames get ``a = b = t``, w = 0.
+    """
+    prev, nxt = _prev_next(vis)
+    n = vis.shape[-1]
+    a = np.where(prev >= 0, prev, nxt)
+    b = np.where(nxt < n, nxt, prev)
+    span = b - a
+    w = np.where(span > 0, (np.arange(n) - a) / np.maximum(span, 1), 0.0)
+    return a, b, w
+
+
+def fill_linear(x, mask, *, axis: int = 0) -> np.ndarray:
+    """Linear interpolation of masked frames between the visible frames around them (any
+    feature array, e.g. root translation); ends are held at the first / last visible frame.
+
+    ``x (N, ...)`` (or with leading dims and ``axis``), ``mask (N,)``/``(L..., N)``; float out.
+    Visible frames are unchanged.
+    """
+    x = np.asarray(x)
+    dtype = x.dtype if np.issubdtype(x.dtype, np.floating) else np.dtype(np.float64)
+    ax = _time_axis(x.ndim, axis, 0, "fill_linear")
+    vis = _visible(mask, x.shape[: ax + 1], "fill_linear")
+    a, b, w = _bracket(vis)
+    x64 = x.astype(np.float64)
+    xa, xb = _gather_time(x64, a, ax), _gather_time(x64, b, ax)
+    w = w.reshape(w.shape + (1,) * (x.ndim - ax - 1))
+    out = xa + w * (xb - xa)
+    keep = vis.reshape(vis.shape + (1,) * (x.ndim - ax - 1))
+    return np.where(keep, x64, out).astype(dtype, copy=False)
+
+
+def fill_slerp(rotmats, mask, *, axis: int | None = None) -> np.ndarray:
+    """Slerp of every joint's rotation across each run of masked frames (shortest path, at
+    constant angular speed from the last visible frame before to the first one after);
+    frames before the first / after the last visible frame hold it.
+
+    ``rotmats (..., N, J, 3, 3)`` or 6D ``(..., N, J, 6)`` -> ``(..., N, J, 3, 3)``; visible
+    frames are returned unchanged (re-orthonormalised for 6D input).
+    """
+    six, ax, dtype = _as_sixd(rotmats, axis, "fill_slerp")
+    r = sixd_to_rotmat(six) if np.asarray(rotmats).shape[-1] == 6 else np.asarray(rotmats, np.float64)
+    vis = _visible(mask, r.shape[: ax + 1], "fill_slerp")
+    a, b, w = _bracket(vis)
+    ra, rb = _gather_time(r, a, ax), _gather_time(r, b, ax)
+    w = np.broadcast_to(w.reshape(w.shape + (1,) * (r.ndim - ax - 3)), ra.shape[:-2])
+    out = slerp_rotmat(ra, rb, w)
+    keep = vis.reshape(vis.shape + (1,) * (r.ndim - ax - 1))
+    return np.where(keep, r, out).astype(dtype, copy=False)
 
 
 # --------------------------------------------------------------------------- rotation input

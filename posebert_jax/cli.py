@@ -2,7 +2,7 @@
 
     posebert-jax demo [--out DIR]                        prepare LAFAN1, train, evaluate, report
     posebert-jax train --config PRESET|FILE --workdir DIR [--set key=value ...]
-    posebert-jax evaluate --workdir DIR [--splits test ...]  denoise / fill scores of a trained run
+    posebert-jax evaluate --workdir DIR [--task all|denoise|fill|drop|future|inbetween|mpvpe]  report
     posebert-jax data --config PRESET|FILE             a few batches' shapes + windows/s
     posebert-jax info --config PRESET|FILE [--set key=value ...]
     posebert-jax sweep experiments/STUDY.py [--jobs N] [--print-commands]   ablations, grids, search
@@ -78,17 +78,8 @@ def cmd_info(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    import json
-
-    from posebert_jax.evaluate import evaluate_workdir, format_table
-    res = evaluate_workdir(args.workdir, store=args.store, splits=tuple(args.splits),
-                           best=not args.last)
-    print(format_table(res))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-        print(f"wrote {args.json}")
-    return 0
+    from posebert_jax.tasks import evaluate_command
+    return evaluate_command(args)
 
 
 def cmd_data(args) -> int:
@@ -267,15 +258,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--process-id", type=int, metavar="I", help="0..N-1 (env JAX_PROCESS_ID)")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("evaluate", help="score a trained work dir: denoise / fill on whole sequences",
-                       description="Denoising (0.05 rad) and filling (30%% dropped frames) on every "
-                                   "sequence of the given splits; MPJPE in mm of the input, a "
-                                   "Savitzky-Golay baseline and PoseBERT.")
-    p.add_argument("--workdir", required=True)
-    p.add_argument("--store", default=None, help="store to evaluate on (default: the run's)")
-    p.add_argument("--splits", nargs="+", default=["test"], help="default: %(default)s")
-    p.add_argument("--last", action="store_true", help="use the last checkpoint, not best/")
-    p.add_argument("--json", default=None, help="also write the results to this JSON file")
+    p = sub.add_parser("evaluate", help="score a trained work dir on every task; report.md + plots",
+                       description="Every task of the paper on whole held-out sequences: denoise, "
+                                   "fill, the frame-drop curve, future prediction, LAFAN1 "
+                                   "in-betweening (and MPVPE with --body-model), PoseBERT against "
+                                   "the baselines; writes report.md, report.json and plots into "
+                                   "the work dir (or --out).")
+    from posebert_jax.tasks import add_evaluate_arguments
+    add_evaluate_arguments(p)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("data", help="print a few training batches' shapes and the pipeline's windows/s")

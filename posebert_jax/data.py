@@ -59,7 +59,7 @@ from posebert_jax.augment import AugmentConfig, MirrorSpec
 from posebert_jax.masking import MaskConfig
 
 __all__ = ["DataConfig", "WindowSource", "WindowTransform", "BatchTransform", "InputEncoder",
-           "make_train_dataset", "make_eval_windows", "input_dim", "no_augmentation",
+           "make_train_dataset", "input_dim", "no_augmentation",
            "window_starts", "mean_pose_from_store", "BATCH_KEYS", "REPRESENTATIONS"]
 
 log = logging.getLogger(__name__)
@@ -524,59 +524,3 @@ def make_train_dataset(store, split: str | Sequence[str], *, window: int, batch_
         # avoid grain's noisy shared-memory clean-up at interpreter exit)
         ids = ids.map(_PlainArrays())
     return ids
-
-
-def make_eval_windows(store, split: str | Sequence[str], T: int, stride: int | None = None, *,
-                      data_cfg: DataConfig | None = None, aug_cfg: AugmentConfig | None = None,
-                      clips: Sequence[str] | None = None, exclude_clips: Sequence[str] = (),
-                      sequence_filter: Callable[[Any], bool] | None = None) -> dict:
-    """Clean windows of a split for evaluation, as one dict of stacked arrays (N windows).
-
-    Windows start every ``stride`` (default T) frames; a last window padded at the end (valid 0)
-    covers the remainder, so with stride = T every real frame appears exactly once. Keys:
-    inputs (N, T, Din) clean inputs of ``data_cfg.representation``, mask (= valid), valid,
-    target_rotmats (N, T, J, 3, 3), target_root (N, T, 3), positions (N, T, J, 3) joint positions
-    (metres; by FK of the targets), sequence (N,) int64 store sequence index, start (N,) int64;
-    in camera mode the windows are placed at the fixed camera placement and target_transl added.
-    """
-    data_cfg = data_cfg or DataConfig()
-    aug_cfg = no_augmentation(aug_cfg)
-    store = _open_store(store)
-    T = int(T)
-    stride = int(stride or T)
-    seqs = store.split_sequences(split, clips=clips, exclude_clips=exclude_clips,
-                                 sequence_filter=sequence_filter)
-    sk = store.skeleton
-    enc = InputEncoder(data_cfg.representation, sk, focal=data_cfg.focal,
-                       image_size=data_cfg.image_size)
-    frames, valid, seq_of, start_of = [], [], [], []
-    for i in seqs:
-        s = store.sequences[i]
-        n = int(s.length)
-        st = list(range(0, max(n - T, 0) + 1, stride))
-        if st[-1] + T < n:
-            st.append(st[-1] + stride)
-        st = np.asarray(st)
-        t = st[:, None] + np.arange(T)[None]
-        valid.append((t < n).astype(np.float32))
-        frames.append(int(s.start) + np.minimum(t, n - 1))
-        seq_of.append(np.full(len(st), i))
-        start_of.append(st)
-    frames = np.concatenate(frames)
-    rot = npr.sixd_to_rotmat(np.asarray(store.rotations[frames.reshape(-1)], np.float32))
-    rot = rot.reshape(*frames.shape, *rot.shape[1:]).astype(np.float32)
-    root = np.asarray(store.root_translation[frames.reshape(-1)], np.float32).reshape(*frames.shape, 3)
-    out = {}
-    if data_cfg.use_camera:
-        up = _up_axis(store, aug_cfg)
-        rot, root = aug_lib.random_camera_placement(None, rot, root, sk.offsets[0], aug_cfg,
-                                                    up_axis=up, focal=data_cfg.focal,
-                                                    image_size=data_cfg.image_size)
-        out["target_transl"] = enc.transl_target(root)
-    valid = np.concatenate(valid)
-    out.update(inputs=(enc(rot, root) * valid[..., None]).astype(np.float32), mask=valid.copy(),
-               valid=valid, target_rotmats=rot, target_root=root,
-               positions=enc.positions(rot, root).astype(np.float32),
-               sequence=np.concatenate(seq_of).astype(np.int64),
-               start=np.concatenate(start_of).astype(np.int64))
-    return out

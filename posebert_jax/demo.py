@@ -132,6 +132,10 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
                     "test2.bvh[2825:3945] (never trained on), cross_clip = all of test2.bvh, "
                     "evaluated with the model trained without test2.bvh",
     }
+    from posebert_jax.evaluate import sequence_model
+    from posebert_jax.tasks import quick_tasks
+    quick = quick_tasks(sequence_model(main["trainer"], main["params"], main["config"], sk), store)
+    report.update({k: v for k, v in quick.items() if k.startswith(("drop_curve", "future", "inbetween"))})
     report["seconds"] = round(time.perf_counter() - t0, 1)
     save_config(main["config"], out / "config_main.json")
     save_config(cross["config"], out / "config_cross_clip.json")
@@ -141,6 +145,12 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
     md = (f"# PoseBERT demo on LAFAN1\n\n{format_table(report)}\n\nMPJPE in mm. {report['protocol']}.\n\n"
           f"Training: {json.dumps(report['training'])}\n\n![loss](loss_curves.png)\n\n"
           f"![example](example.png)\n")
+    from posebert_jax.reports import drop_table, future_table, inbetween_table
+    md += (f"\n## Main model: frame-drop curve (0.05 rad noise)\n\n{drop_table(report['drop_curve'])}\n"
+           f"\n## Main model: future prediction from {report['future_info']['observed']} noisy "
+           f"frames\n\n{future_table(report['future'])}\n"
+           f"\n## Main model: LAFAN1 in-betweening (n/m: longer than the window)\n\n"
+           f"{inbetween_table(report['inbetween'])}\n")
     (out / "report.md").write_text(md)
     print("\n" + format_table(report))
     print(f"\ndone in {report['seconds'] / 60:.1f} min")

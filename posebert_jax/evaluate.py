@@ -1,19 +1,31 @@
-"""Evaluation on whole sequences: sliding-window inference, the denoise / fill tasks, and metrics
-of the noisy input, the Savitzky-Golay baseline and PoseBERT side by side.
+"""Evaluation on whole sequences: the one path from clean motion to scores, for every input
+representation (rotations, 3D keypoints, 3D + 2D keypoints).
+
+    clean (N, J, 3, 3) + root (N, 3)
+      -> SequenceModel.place        the model's frame (the camera frame for camera-centric models)
+      -> make_task_input            perturbation: axis-angle noise, dropped frames (mask)
+      -> SequenceModel.run          encode with the model's own InputEncoder, sliding windows,
+                                    stitched (predict_sequence), every frame's rotations
+      -> baselines on the same perturbed rotations (nearest, slerp, Savitzky-Golay, median)
+      -> metrics                    FK joint positions with the root at the origin, mm
 
 Joint positions come from forward kinematics of the local rotations with the root at the origin
-(root orientation included, translation dropped), as in the design notes' measurements; errors in mm.
+(root orientation included, translation dropped); errors in
+mm. The tasks built on this path (drop curve, future prediction, in-betweening, MPVPE) are in
+`tasks.py`.
 """
 from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from posebert_jax import baselines, metrics
+from posebert_jax.data import window_starts
 from posebert_jax.kinematics import positions_root_at_origin
 from posebert_jax.masking import rotation_noise
 from posebert_jax.np_rotations import sixd_to_rotmat
@@ -23,16 +35,26 @@ from posebert_jax.skeleton import Skeleton
 
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
-    """One evaluation task: Gaussian axis-angle noise on visible frames and/or dropped frames."""
+    """One perturbation of clean motion: Gaussian axis-angle noise on visible frames and/or
+    dropped frames (in blocks of 1..max_block frames, or independently with drop_mode="random")."""
     name: str
     noise_std: float = 0.0      # rad, on every visible frame
-    drop_fraction: float = 0.0  # fraction of frames removed (in blocks of 1..max_block frames)
+    drop_fraction: float = 0.0  # fraction of frames removed
     max_block: int = 8
     seed: int = 0
+    drop_mode: str = "blocks"   # "blocks" | "random" (each frame independently, exact count)
+
+    def __post_init__(self):
+        if self.drop_mode not in ("blocks", "random"):
+            raise ValueError(f"TaskSpec.drop_mode must be 'blocks' or 'random', got {self.drop_mode!r}")
+        if not 0.0 <= self.drop_fraction < 1.0:
+            raise ValueError(f"TaskSpec.drop_fraction must be in [0, 1), got {self.drop_fraction}")
 
 
 DENOISE = TaskSpec("denoise", noise_std=0.05)
 FILL = TaskSpec("fill", drop_fraction=0.3)
+
+METHODS = ("input", "slerp", "savgol", "median", "posebert")  # "input" = nearest-filled input
 
 
 def drop_mask(rng: np.random.Generator, n: int, fraction: float, max_block: int) -> np.ndarray:
@@ -48,21 +70,44 @@ def drop_mask(rng: np.random.Generator, n: int, fraction: float, max_block: int)
     return mask
 
 
+def random_drop_mask(rng: np.random.Generator, n: int, fraction: float) -> np.ndarray:
+    """(n,) float mask with exactly round(fraction n) frames (a uniform subset) set to 0,
+    keeping at least one frame."""
+    mask = np.ones(n, np.float32)
+    k = min(int(round(fraction * n)), n - 1)
+    mask[rng.choice(n, size=k, replace=False)] = 0.0
+    return mask
+
+
 def make_task_input(rotmats: np.ndarray, task: TaskSpec) -> tuple[np.ndarray, np.ndarray]:
     """Clean (N, J, 3, 3) -> (perturbed rotmats, mask (N,)); deterministic for task.seed."""
     rng = np.random.default_rng(task.seed)
     noisy = rotation_noise(rng, rotmats, task.noise_std) if task.noise_std > 0 else rotmats.copy()
-    mask = (drop_mask(rng, len(rotmats), task.drop_fraction, task.max_block)
-            if task.drop_fraction > 0 else np.ones(len(rotmats), np.float32))
+    if task.drop_fraction <= 0:
+        mask = np.ones(len(rotmats), np.float32)
+    elif task.drop_mode == "random":
+        mask = random_drop_mask(rng, len(rotmats), task.drop_fraction)
+    else:
+        mask = drop_mask(rng, len(rotmats), task.drop_fraction, task.max_block)
     return noisy.astype(np.float32), mask
 
 
-def window_starts(n: int, window: int, stride: int) -> np.ndarray:
-    """Window starts covering [0, n): every `stride` frames plus one window flush with the end."""
-    if n <= window:
-        return np.zeros(1, np.int64)
-    starts = np.arange(0, n - window + 1, stride)
-    return np.unique(np.append(starts, n - window))
+def _batched(predict_fn, inputs: np.ndarray, mask: np.ndarray, batch_size: int) -> dict:
+    """predict_fn over (W, T, ...) windows in batches, each padded (masked windows) to a power
+    of two so a jitted predict compiles for a few shapes only; -> outputs of the W windows."""
+    W = len(inputs)
+    outs = []
+    for b in range(0, W, batch_size):
+        x, m = inputs[b:b + batch_size], mask[b:b + batch_size]
+        n = len(x)
+        size = min(batch_size, 1 << max(n - 1, 0).bit_length())
+        if size > n:
+            x = np.concatenate([x, np.zeros((size - n,) + x.shape[1:], x.dtype)])
+            m = np.concatenate([m, np.zeros((size - n,) + m.shape[1:], m.dtype)])
+        o = jax.device_get(predict_fn(jnp.asarray(x), jnp.asarray(m)))
+        outs.append({k: np.asarray(v)[:n] for k, v in o.items()
+                     if np.ndim(v) >= 1 and np.shape(v)[0] == size})
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
 
 def predict_sequence(predict_fn, inputs: np.ndarray, mask: np.ndarray, window: int, *,
@@ -88,11 +133,7 @@ def predict_sequence(predict_fn, inputs: np.ndarray, mask: np.ndarray, window: i
         mask = np.concatenate([mask, np.zeros(pad, mask.dtype)])
     starts = window_starts(len(inputs), window, stride)
     idx = starts[:, None] + np.arange(window)[None]                       # (W, T)
-    outs = []
-    for b in range(0, len(starts), batch_size):
-        sl = idx[b:b + batch_size]
-        outs.append(jax.device_get(predict_fn(jnp.asarray(inputs[sl]), jnp.asarray(mask[sl]))))
-    out = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    out = _batched(predict_fn, inputs[idx], mask[idx], batch_size)
     out = {k: v for k, v in out.items() if v.ndim >= 2 and v.shape[1] == window}
     if blend == "average":
         tri = 1.0 - np.abs(np.arange(window) - (window - 1) / 2.0) / (window / 2.0)  # > 0
@@ -119,6 +160,107 @@ def predict_sequence(predict_fn, inputs: np.ndarray, mask: np.ndarray, window: i
     return {k: v[w, t][:n] for k, v in out.items()}
 
 
+# ============================================================================================
+# the model side of the one path
+
+
+@dataclasses.dataclass(frozen=True)
+class SequenceModel:
+    """A trained windowed model and how to feed it any motion, whatever its input representation.
+
+    predict_fn(inputs (B, T, Din), mask (B, T)) -> {"sixd", "rotmats", ...} (`Trainer.predict`
+    with its params bound). encoder: the training pipeline's `data.InputEncoder` (None = the 6D
+    of the rotations). camera: the camera-centric variant; `place` then moves each sequence into
+    the camera frame at the validation batches' fixed placement, and the ground truth is compared
+    in that frame too. frame_step: the model was trained on every k-th frame (`data.frame_step`):
+    each of the k phases of a sequence is run separately and the results interleaved.
+    """
+    predict_fn: Callable
+    window: int
+    encoder: object | None = None
+    camera: bool = False
+    root_offset: tuple = (0.0, 0.0, 0.0)
+    up_axis: str = "y"
+    frame_step: int = 1
+    blend: str = "average"
+    name: str = "posebert"
+
+    @property
+    def representation(self) -> str:
+        return "rotations" if self.encoder is None else self.encoder.representation
+
+    def place(self, rotmats: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World (N, J, 3, 3), (N, 3) -> the model's frame (the camera frame if camera)."""
+        if not self.camera:
+            return rotmats, root
+        from posebert_jax.augment import AugmentConfig, random_camera_placement
+        from posebert_jax.data import no_augmentation
+        enc = self.encoder
+        return random_camera_placement(None, rotmats, root, np.asarray(self.root_offset),
+                                       no_augmentation(AugmentConfig()), up_axis=self.up_axis,
+                                       focal=enc.focal, image_size=enc.image_size)
+
+    def encode(self, rotmats: np.ndarray, root: np.ndarray | None, mask: np.ndarray) -> np.ndarray:
+        """(..., N, J, 3, 3) rotations (+ root) -> model inputs (..., N, Din), zero where masked."""
+        if self.encoder is None or self.encoder.representation == "rotations":
+            x = rotations_to_input(rotmats)
+        else:
+            if root is None:
+                root = np.zeros(np.shape(rotmats)[:-3] + (3,), np.float32)
+            x = self.encoder(rotmats, root)
+        return (x * np.asarray(mask)[..., None]).astype(np.float32)
+
+    def run(self, rotmats: np.ndarray, root: np.ndarray | None, mask: np.ndarray) -> np.ndarray:
+        """A whole perturbed sequence (N, J, 3, 3) with mask (N,) -> (N, J, 3, 3) rotations."""
+        x = self.encode(rotmats, root, mask)
+        mask = np.asarray(mask, np.float32)
+        k = self.frame_step
+        if k <= 1:
+            return predict_sequence(self.predict_fn, x, mask, self.window, blend=self.blend)["rotmats"]
+        out = np.zeros(np.shape(rotmats), np.float32)
+        for p in range(min(k, len(x))):
+            out[p::k] = predict_sequence(self.predict_fn, x[p::k], mask[p::k], self.window,
+                                         blend=self.blend)["rotmats"]
+        return out
+
+    def run_windows(self, rotmats: np.ndarray, root: np.ndarray | None, mask: np.ndarray, *,
+                    batch_size: int = 256) -> np.ndarray:
+        """A batch of short clips (W, L, J, 3, 3), mask (W, L), L <= window, each run as one
+        window (padded with masked frames) -> (W, L, J, 3, 3)."""
+        W, L = np.shape(mask)
+        if L > self.window:
+            raise ValueError(f"SequenceModel.run_windows: clips of {L} frames do not fit the "
+                             f"model's window of {self.window}")
+        x = self.encode(rotmats, root, mask)
+        pad = self.window - L
+        x = np.concatenate([x, np.zeros((W, pad, x.shape[-1]), np.float32)], 1)
+        m = np.concatenate([np.asarray(mask, np.float32), np.zeros((W, pad), np.float32)], 1)
+        return _batched(self.predict_fn, x, m, batch_size)["rotmats"][:, :L].astype(np.float32)
+
+
+def sequence_model(trainer, params, cfg, skeleton) -> SequenceModel:
+    """The `SequenceModel` of a trained (trainer, params, config) on `skeleton` (the store's)."""
+    from posebert_jax.data import InputEncoder
+    d = cfg.data
+    enc = None
+    if d.representation != "rotations" or d.use_camera:
+        enc = InputEncoder(d.representation, skeleton, focal=d.focal, image_size=d.image_size)
+    up = cfg.augment.up_axis or "y"
+    return SequenceModel(functools.partial(trainer.predict, params), d.window, encoder=enc,
+                         camera=d.use_camera, root_offset=tuple(np.asarray(skeleton.offsets[0]).tolist()),
+                         up_axis=up, frame_step=int(getattr(d, "frame_step", 1)))
+
+
+def _as_model(model, predict_fn, window) -> SequenceModel | None:
+    if model is not None:
+        return model
+    return None if predict_fn is None else SequenceModel(predict_fn, window)
+
+
+# ============================================================================================
+# metrics of the path
+
+
 @functools.lru_cache(maxsize=8)
 def _root_at_origin_fk(skeleton: Skeleton):
     return jax.jit(functools.partial(positions_root_at_origin, skeleton=skeleton))
@@ -138,6 +280,8 @@ def _summary(preds, pred_positions, gts, gt_positions, valids=None) -> dict:
             continue
         per.append(metrics.pose_metrics(pos, gt_pos, v, pred_rotmats=pred, gt_rotmats=gt))
         weights.append(per[-1].pop("frames"))
+    if not per:
+        return {}
     keys = set.intersection(*(set(m) for m in per))
     w = np.asarray(weights)
     out = {k: float(np.sum([m[k] for m in per] * w) / w.sum()) for k in sorted(keys)}
@@ -145,26 +289,57 @@ def _summary(preds, pred_positions, gts, gt_positions, valids=None) -> dict:
     return out
 
 
-def evaluate_sequences(sequences: list[np.ndarray], skeleton: Skeleton, task: TaskSpec, *,
-                       predict_fn=None, window: int = 16, savgol_window: int = 9,
-                       savgol_order: int = 2) -> dict:
-    """Metrics (mm, degrees) of input / savgol / posebert on clean (N, J, 3, 3) sequences.
+def run_methods(noisy: np.ndarray, mask: np.ndarray, root: np.ndarray | None, *,
+                model: SequenceModel | None, methods=METHODS, savgol_window: int = 9,
+                savgol_order: int = 2, median_window: int = 5) -> dict:
+    """Every method's (N, J, 3, 3) output on one perturbed sequence (nearest-filled input,
+    slerp fill, Savitzky-Golay and median filter after nearest fill, PoseBERT)."""
+    out = {}
+    for m in methods:
+        if m == "input":
+            out[m] = baselines.fill_nearest(noisy, mask)
+        elif m == "slerp":
+            out[m] = baselines.fill_slerp(noisy, mask)
+        elif m == "savgol":
+            out[m] = baselines.savgol_baseline(noisy, mask, window=savgol_window, order=savgol_order)
+        elif m == "median":
+            out[m] = baselines.median_filter_baseline(noisy, mask, window=median_window)
+        elif m == "posebert":
+            if model is not None:
+                out[m] = model.run(noisy, root, mask)
+        else:
+            raise ValueError(f"evaluate: unknown method {m!r}; known: {METHODS}")
+    return {k: np.asarray(v, np.float32) for k, v in out.items()}
 
-    "input" for missing frames is the nearest visible frame (what a pipeline without PoseBERT
-    would show). Metrics cover all frames and, for fill, also the missing ones only
-    (`*_missing`).
+
+def evaluate_sequences(sequences: list[np.ndarray], skeleton: Skeleton, task: TaskSpec, *,
+                       predict_fn=None, window: int = 16, model: SequenceModel | None = None,
+                       roots: list[np.ndarray] | None = None,
+                       methods=("input", "slerp", "savgol", "median", "posebert"),
+                       savgol_window: int = 9, savgol_order: int = 2,
+                       return_outputs: bool = False) -> dict:
+    """Metrics (mm, degrees) of every method in `methods` on clean (N, J, 3, 3) sequences.
+
+    model: a `SequenceModel` (any representation); or predict_fn + window, the shorthand for a
+    rotation-input model. roots: the sequences' (N, 3) root translations (keypoint models need
+    them; zeros if None). "input" for missing frames is the nearest visible frame (what a
+    pipeline without PoseBERT would show). Metrics cover all frames and, with dropped frames,
+    also the missing ones only (`*_missing`). return_outputs adds "outputs": per method the list
+    of predicted rotations, plus "gt" and "masks" (for plots; not JSON).
     """
-    rows = {"input": [], "savgol": [], "posebert": []}
+    model = _as_model(model, predict_fn, window)
+    rows: dict[str, list] = {m: [] for m in methods}
     gts, masks = [], []
     for i, clean in enumerate(sequences):
         clean = np.asarray(clean, np.float32)
+        root = (np.zeros((len(clean), 3), np.float32) if roots is None
+                else np.asarray(roots[i], np.float32))
+        if model is not None:
+            clean, root = model.place(clean, root)
         noisy, mask = make_task_input(clean, dataclasses.replace(task, seed=task.seed + i))
-        rows["input"].append(baselines.fill_nearest(noisy, mask))
-        rows["savgol"].append(baselines.savgol_baseline(noisy, mask, window=savgol_window,
-                                                         order=savgol_order))
-        if predict_fn is not None:
-            inputs = (rotations_to_input(noisy) * mask[:, None]).astype(np.float32)
-            rows["posebert"].append(predict_sequence(predict_fn, inputs, mask, window)["rotmats"])
+        for m, r in run_methods(noisy, mask, root, model=model, methods=methods,
+                                savgol_window=savgol_window, savgol_order=savgol_order).items():
+            rows[m].append(r)
         gts.append(clean)
         masks.append(mask)
     gt_pos = [positions_from_rotmats(g, skeleton) for g in gts]
@@ -172,7 +347,6 @@ def evaluate_sequences(sequences: list[np.ndarray], skeleton: Skeleton, task: Ta
     for name, preds in rows.items():
         if not preds:
             continue
-        preds = [np.asarray(p, np.float32) for p in preds]
         pos = [positions_from_rotmats(p, skeleton) for p in preds]  # once, for both summaries
         report[name] = _summary(preds, pos, gts, gt_pos)
         if task.drop_fraction > 0:
@@ -180,6 +354,9 @@ def evaluate_sequences(sequences: list[np.ndarray], skeleton: Skeleton, task: Ta
             report[name].update({f"{k}_missing": v for k, v in miss.items() if k != "accel"})
     report["num_frames"] = int(sum(len(g) for g in gts))
     report["task"] = dataclasses.asdict(task)
+    if return_outputs:
+        report["outputs"] = {k: v for k, v in rows.items() if v}
+        report["gt"], report["masks"] = gts, masks
     return report
 
 
@@ -188,38 +365,50 @@ def split_rotmats(store, split: str) -> list[np.ndarray]:
     return [np.asarray(store.sequence_rotmats(i), np.float32) for i in store.split_sequences(split)]
 
 
-def evaluate_workdir(workdir, *, store=None, splits=("test",), tasks=(DENOISE, FILL),
-                     best: bool = True) -> dict:
-    """Scores a trained work dir on whole sequences of `splits` of its store (or `store`)."""
+def split_clips(store, split: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(rotations (N, J, 3, 3), root translations (N, 3)) of every sequence of a split."""
+    ids = store.split_sequences(split)
+    return ([np.asarray(store.sequence_rotmats(i), np.float32) for i in ids],
+            [np.asarray(store.sequence_root_translation(i), np.float32) for i in ids])
+
+
+def load_sequence_model(workdir, *, best: bool = True, store=None):
+    """(SequenceModel, config, opened store) of a trained work dir (its own store by default)."""
     from posebert_jax.store import MotionStore
     from posebert_jax.train import load_trained
     trainer, params, cfg = load_trained(workdir, best=best)
-    if cfg.data.representation != "rotations":
-        raise ValueError(f"{workdir}: whole-sequence evaluation supports the rotation "
-                         f"representation only, not {cfg.data.representation!r}")
     store = MotionStore.open(store or cfg.data.store)
-    predict = functools.partial(trainer.predict, params)
+    return sequence_model(trainer, params, cfg, store.skeleton), cfg, store
+
+
+def evaluate_workdir(workdir, *, store=None, splits=("test",), tasks=(DENOISE, FILL),
+                     best: bool = True) -> dict:
+    """Denoise / fill scores of a trained work dir on whole sequences of `splits` of its store
+    (or `store`), for any input representation. `tasks.run_tasks` adds the other tasks."""
+    model, _, store = load_sequence_model(workdir, best=best, store=store)
     out = {}
     for split in splits:
-        seqs = split_rotmats(store, split)
+        seqs, roots = split_clips(store, split)
         for task in tasks:
-            out[f"{split}_{task.name}"] = evaluate_sequences(
-                seqs, store.skeleton, task, predict_fn=predict, window=cfg.data.window)
+            out[f"{split}_{task.name}"] = evaluate_sequences(seqs, store.skeleton, task,
+                                                             model=model, roots=roots)
     return out
 
 
 def format_table(results: dict) -> str:
-    """A Markdown table (MPJPE mm of input / savgol / posebert, PoseBERT PA-MPJPE and accel)
-    of every task result in `results` (other entries are skipped)."""
-    lines = ["| task | frames | input MPJPE | Savitzky-Golay MPJPE | PoseBERT MPJPE | "
-             "PoseBERT PA-MPJPE | PoseBERT accel |",
-             "|---|---|---|---|---|---|---|"]
+    """A Markdown table (MPJPE mm of every method, PoseBERT PA-MPJPE and accel) of every
+    denoise / fill result in `results` (other entries are skipped)."""
     nan = float("nan")
-    for key, r in results.items():
-        if not isinstance(r, dict) or "input" not in r:
-            continue
+    names = {"input": "input", "slerp": "slerp fill", "savgol": "Savitzky-Golay",
+             "median": "median", "posebert": "PoseBERT"}
+    rows = {k: r for k, r in results.items() if isinstance(r, dict) and "input" in r}
+    cols = [m for m in METHODS if any(m in r for r in rows.values())]
+    lines = ["| task | frames | " + " | ".join(f"{names[m]} MPJPE" for m in cols)
+             + " | PoseBERT PA-MPJPE | PoseBERT accel |",
+             "|---|---|" + "---|" * (len(cols) + 2)]
+    for key, r in rows.items():
         pb = r.get("posebert", {})
-        lines.append(f"| {key} | {r['num_frames']} | {r['input']['mpjpe']:.1f} | "
-                     f"{r['savgol']['mpjpe']:.1f} | {pb.get('mpjpe', nan):.1f} | "
-                     f"{pb.get('pa_mpjpe', nan):.1f} | {pb.get('accel', nan):.2f} |")
+        vals = " | ".join(f"{r.get(m, {}).get('mpjpe', nan):.1f}" for m in cols)
+        lines.append(f"| {key} | {r['num_frames']} | {vals} | {pb.get('pa_mpjpe', nan):.1f} | "
+                     f"{pb.get('accel', nan):.2f} |")
     return "\n".join(lines)

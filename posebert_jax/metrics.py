@@ -28,6 +28,10 @@ __all__ = [
     "pa_pck3d",
     "rotation_error",
     "pose_metrics",
+    "align_quat_signs",
+    "l2q",
+    "l2p",
+    "npss",
 ]
 
 
@@ -207,6 +211,73 @@ def rotation_error(pred_rotmats, gt_rotmats, valid=None, *, degrees: bool = True
     if degrees:
         ang = np.degrees(ang)
     return _reduce("rotation_error", ang.mean(axis=-1), valid, reduce)
+
+
+# --------------------------------------------------------------------------- in-betweening
+# The LAFAN1 transition benchmark (Harvey et al. 2020, ubisoft-laforge-animation-dataset):
+# L2Q and NPSS on global quaternions, L2P on global positions normalised by the training set's
+# per-coordinate mean / std; every value averaged over the transition frames of every window.
+
+
+def align_quat_signs(pred_quats, gt_quats) -> np.ndarray:
+    """``pred_quats`` with each quaternion's sign flipped where that brings it closer to the
+    ground truth's (q and -q are the same rotation). ``(..., 4)`` -> ``(..., 4)``."""
+    p, g = _check_pair("align_quat_signs", pred_quats, gt_quats, (4,))
+    return np.where(np.sum(p * g, axis=-1, keepdims=True) < 0, -p, p)
+
+
+def l2q(pred_quats, gt_quats, valid=None, *, reduce: bool = True):
+    """L2Q: per frame ``sqrt(sum_{j,c} (q - q_gt)^2)`` over all joints' global quaternions
+    ``(..., J, 4)``, averaged over frames. Signs of ``pred`` are aligned to ``gt`` first
+    (:func:`align_quat_signs`), so only the rotation counts, not its quaternion's sign."""
+    p, g = _check_pair("l2q", pred_quats, gt_quats, (None, 4))
+    p = align_quat_signs(p, g)
+    per_frame = np.sqrt(np.sum((p - g) ** 2, axis=(-2, -1)))
+    return _reduce("l2q", per_frame, valid, reduce)
+
+
+def l2p(pred_pos, gt_pos, mean, std, valid=None, *, reduce: bool = True):
+    """L2P: per frame the L2 norm over all J*3 global position coordinates of
+    ``(x - mean) / std`` differences, averaged over frames.
+
+    ``pred_pos, gt_pos (..., J, 3)``; ``mean, std`` of shape ``(J, 3)`` or ``(J*3,)`` (the
+    training set's statistics; the mean cancels in the difference but is kept for the protocol).
+    """
+    p, g = _check_pair("l2p", pred_pos, gt_pos, (None, 3))
+    shape = p.shape[-2:]
+    mean = np.asarray(mean, np.float64).reshape(shape)
+    std = np.asarray(std, np.float64).reshape(shape)
+    if np.any(std <= 0):
+        raise ValueError("metrics.l2p: std must be > 0 everywhere")
+    d = ((p - mean) / std) - ((g - mean) / std)
+    per_frame = np.sqrt(np.sum(d ** 2, axis=(-2, -1)))
+    return _reduce("l2p", per_frame, valid, reduce)
+
+
+def npss(gt_seq, pred_seq) -> float:
+    """Normalised Power Spectrum Similarity (Gopalakrishnan et al. 2019) as the LAFAN1
+    benchmark computes it: ``gt_seq, pred_seq (B, T, D)`` (e.g. flattened global quaternions).
+
+    Per (sequence, feature): power = squared real part of the FFT along time, normalised to sum
+    1, cumulated; the distance is the L1 norm between the two cumulative spectra (an earth
+    mover's distance); the result is the average over (sequence, feature) weighted by the
+    ground truth's total power. Identical sequences give 0.
+    """
+    g, p = _check_pair("npss", gt_seq, pred_seq, (None, None))
+    if g.ndim != 3:
+        raise ValueError(f"metrics.npss: expected (B, T, D) arrays, got {g.shape}")
+    gp = np.real(np.fft.fft(g, axis=1)) ** 2
+    pp = np.real(np.fft.fft(p, axis=1)) ** 2
+    gt_total = gp.sum(axis=1)
+    pred_total = pp.sum(axis=1)
+    if not np.any(gt_total > 0):
+        raise ValueError("metrics.npss: the ground truth has zero power everywhere (all-zero)")
+    # An all-zero feature has no spectrum: its normalised power is taken as 0 (a ground-truth
+    # one has weight 0 anyway).
+    cdf_g = np.cumsum(gp / np.where(gt_total > 0, gt_total, 1.0)[:, None], axis=1)
+    cdf_p = np.cumsum(pp / np.where(pred_total > 0, pred_total, 1.0)[:, None], axis=1)
+    emd = np.abs(cdf_p - cdf_g).sum(axis=1)                      # (B, D)
+    return float(np.average(emd, weights=gt_total))
 
 
 # --------------------------------------------------------------------------- summary

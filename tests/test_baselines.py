@@ -230,3 +230,48 @@ def test_velocity_baseline_batched_matches_rows():
     for b in range(2):
         np.testing.assert_allclose(out[b], B.velocity_baseline(seqs[b], mask[b]), atol=1e-5)
     np.testing.assert_allclose(out[mask], seqs[mask], atol=1e-6)  # visible frames kept
+
+
+# --------------------------------------------------------------------------- slerp / linear fill
+
+
+def test_fill_slerp_matches_scipy_slerp():
+    from scipy.spatial.transform import Slerp
+    n, J = 25, 3
+    r = Rotation.random(n * J, random_state=4).as_matrix().reshape(n, J, 3, 3)
+    mask = np.ones(n)
+    mask[[0, 1, 5, 6, 7, 12, 20, 23, 24]] = 0
+    out = B.fill_slerp(r, mask)
+    vis = np.flatnonzero(mask)
+    t = np.clip(np.arange(n), vis[0], vis[-1])  # ends are held, not extrapolated
+    for j in range(J):
+        ref = Slerp(vis, Rotation.from_matrix(r[vis, j]))(t).as_matrix()
+        np.testing.assert_allclose(out[:, j], ref, atol=1e-9)
+    np.testing.assert_array_equal(out[mask > 0], r[mask > 0])
+    # 6D input and a batch with the time axis given
+    six = r[..., :, :2].reshape(n, J, 6)
+    np.testing.assert_allclose(B.fill_slerp(six, mask), out, atol=1e-9)
+    both = B.fill_slerp(np.stack([r, r]), np.stack([mask, np.ones(n)]))
+    np.testing.assert_allclose(both[0], out, atol=1e-12)
+    np.testing.assert_allclose(both[1], r, atol=1e-12)
+
+
+def test_fill_slerp_no_mask_is_identity_and_all_missing_errors():
+    r = _smooth_sequence(10)
+    np.testing.assert_array_equal(B.fill_slerp(r, np.ones(10)), r)
+    with pytest.raises(ValueError, match="no visible frame"):
+        B.fill_slerp(r, np.zeros(10))
+
+
+def test_fill_linear_matches_np_interp():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(30, 4))
+    mask = rng.random(30) > 0.6
+    mask[3] = True
+    out = B.fill_linear(x, mask)
+    vis = np.flatnonzero(mask)
+    ref = np.stack([np.interp(np.arange(30), vis, x[vis, k]) for k in range(4)], -1)
+    np.testing.assert_allclose(out, ref, atol=1e-12)
+    # time along axis 1 of a batch
+    xb = np.stack([x, 2 * x])
+    np.testing.assert_allclose(B.fill_linear(xb, mask, axis=1)[1], 2 * ref, atol=1e-12)

@@ -1,4 +1,4 @@
-"""The grain training pipeline and the evaluation windows, on tiny stores."""
+"""The grain training pipeline on tiny stores."""
 import json
 import pickle
 import tempfile
@@ -210,36 +210,6 @@ def test_windows_and_sequence_selection():
                                   data_cfg=D.DataConfig(exclude_clips=("clip0.bvh",)),
                                   mask_cfg=CLEAN_MASK, aug_cfg=NO_AUG), 1)[0]
     assert all(find_window(st, r) >= 50 for r in b["target_rotmats"])  # only seq2 frames
-
-
-def test_eval_windows_cover_every_frame_once(store):
-    ev = D.make_eval_windows(store, "train", 16)
-    n = sum(s.length for s in store.sequences)
-    assert ev["valid"].sum() == n
-    counts = np.zeros(n)
-    for k, (s, a) in enumerate(zip(ev["sequence"], ev["start"])):
-        info = store.sequences[s]
-        v = ev["valid"][k] > 0
-        idx = info.start + a + np.arange(16)[v]
-        counts[idx] += 1
-        np.testing.assert_allclose(ev["target_rotmats"][k][v], store.rotmats[idx], atol=1e-6)
-        np.testing.assert_allclose(ev["positions"][k][v], store.positions[idx], atol=1e-5)
-    assert np.all(counts == 1)
-    assert np.array_equal(ev["mask"], ev["valid"])
-    np.testing.assert_allclose(ev["inputs"], rep.rotations_to_input(ev["target_rotmats"])
-                               * ev["valid"][..., None], atol=1e-6)
-
-
-def test_eval_windows_camera_variant(store):
-    cfg = D.DataConfig(representation="keypoints3d+2d")
-    ev = D.make_eval_windows(store, "train", 16, data_cfg=cfg)
-    assert ev["inputs"].shape[-1] == 5 * J + 6
-    root_joint = ev["target_root"] + OFFSETS[0]
-    assert root_joint[..., 2].min() > 0
-    np.testing.assert_allclose(ev["target_transl"], rep.translation_target(root_joint), atol=1e-5)
-    # fixed placement: each window's first root at the middle depth, image centre
-    a = AugmentConfig()
-    np.testing.assert_allclose(root_joint[:, 0, 2], 0.5 * (a.depth_min + a.depth_max), atol=1e-4)
 
 
 def test_on_disk_store_and_pickling(tmp_path):

@@ -101,8 +101,9 @@ def test_cli_info_train_evaluate(tmp_path, capsys):
     saved = json.loads((run / "config.json").read_text())
     assert saved["train"]["steps"] == 6 and saved["train"]["eval_every"] == 3  # both --set kept
     assert main(["evaluate", "--workdir", str(run), "--splits", "test", "cross_clip",
-                 "--json", str(tmp_path / "r.json")]) == 0
+                 "--task", "denoise", "fill", "--no-report", "--json", str(tmp_path / "r.json")]) == 0
     res = json.loads((tmp_path / "r.json").read_text())
-    assert set(res) == {"test_denoise", "test_fill", "cross_clip_denoise", "cross_clip_fill"}
-    assert all(np.isfinite(r["posebert"]["mpjpe"]) for r in res.values())
+    tables = {"test_denoise", "test_fill", "cross_clip_denoise", "cross_clip_fill"}
+    assert tables <= set(res) and "drop_curve" not in res and not (run / "report.md").exists()
+    assert all(np.isfinite(res[k]["posebert"]["mpjpe"]) for k in tables)
     assert main(["evaluate", "--workdir", str(tmp_path / "nothing")]) == 2

@@ -233,3 +233,53 @@ def test_pose_metrics_bad_valid():
     x = np.zeros((4, 3, 3))
     with pytest.raises(ValueError, match="pose_metrics: valid"):
         M.pose_metrics(x, x, np.ones(5))
+
+
+# --------------------------------------------------------------------------- in-betweening metrics
+
+
+def test_l2q_hand_case_and_sign_invariance():
+    from posebert_jax.metrics import l2q
+    gt = np.zeros((2, 2, 4))
+    gt[..., 3] = 1.0                                    # identity quaternions (x, y, z, w)
+    pred = gt.copy()
+    pred[0, 0] = [np.sin(0.1), 0, 0, np.cos(0.1)]       # one joint of frame 0 off
+    d = np.linalg.norm(pred[0, 0] - gt[0, 0])
+    assert l2q(pred, gt) == pytest.approx(d / 2)         # frame 0: d, frame 1: 0
+    flipped = pred.copy()
+    flipped[1] *= -1                                    # q and -q: the same rotation
+    assert l2q(flipped, gt) == pytest.approx(d / 2)
+    assert l2q(gt, gt) == 0.0
+
+
+def test_l2p_hand_case():
+    from posebert_jax.metrics import l2p
+    gt = np.zeros((3, 2, 3))
+    pred = gt.copy()
+    pred[1, 0, 0] = 2.0
+    std = np.ones((2, 3))
+    std[0, 0] = 4.0                                     # that coordinate counts 2/4 = 0.5
+    mean = np.full((2, 3), 7.0)                         # cancels
+    assert l2p(pred, gt, mean, std) == pytest.approx(0.5 / 3)
+    assert l2p(pred, gt, mean.reshape(-1), std.reshape(-1)) == pytest.approx(0.5 / 3)
+    with pytest.raises(ValueError, match="std"):
+        l2p(pred, gt, mean, np.zeros((2, 3)))
+
+
+def test_npss_identical_is_zero_and_matches_a_loop_reference():
+    from posebert_jax.metrics import npss
+    rng = np.random.default_rng(0)
+    gt = rng.normal(size=(3, 16, 5))
+    assert npss(gt, gt) == pytest.approx(0.0, abs=1e-12)
+    pred = gt + 0.3 * rng.normal(size=gt.shape)
+    # independent per-(sequence, feature) loop: power spectra -> cdfs -> L1, weighted by power
+    num = den = 0.0
+    for b in range(3):
+        for d in range(5):
+            pg = np.real(np.fft.fft(gt[b, :, d])) ** 2
+            pp = np.real(np.fft.fft(pred[b, :, d])) ** 2
+            emd = np.abs(np.cumsum(pp / pp.sum()) - np.cumsum(pg / pg.sum())).sum()
+            num += pg.sum() * emd
+            den += pg.sum()
+    assert npss(gt, pred) == pytest.approx(num / den, rel=1e-10)
+    assert npss(gt, 5.0 * gt) == pytest.approx(0.0, abs=1e-12)  # scale-free: spectra normalised

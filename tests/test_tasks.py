@@ -1,0 +1,279 @@
+"""Every evaluation task on generated motion: output schema and one property each, the one
+evaluation path for every input representation, the report writer and the CLI."""
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from motion_fixtures import TINY_SKELETON, smooth_motion, write_tiny_store
+from scipy.spatial.transform import Rotation
+
+from posebert_jax import tasks
+from posebert_jax.evaluate import (SequenceModel, TaskSpec, evaluate_sequences, make_task_input,
+                                   random_drop_mask)
+from posebert_jax.np_rotations import rotmat_to_sixd, sixd_to_rotmat
+
+J = TINY_SKELETON.num_joints
+
+
+def identity_predict(inputs, mask):
+    """A 'model' returning its (6D) input: PoseBERT's output equals what it was given."""
+    B, T, D = inputs.shape
+    x = np.asarray(inputs).reshape(B, T, D // 6, 6)
+    return {"rotmats": jnp.asarray(sixd_to_rotmat(x)), "sixd": jnp.asarray(inputs)}
+
+
+def oracle_model(clean_windows):
+    """A 'model' that returns the ground truth of the windows it is run on (run_windows only)."""
+    def predict(inputs, mask):
+        B, T = mask.shape
+        r = clean_windows[:B, :T]
+        pad = T - r.shape[1]
+        r = np.concatenate([r, np.broadcast_to(np.eye(3), (B, pad, J, 3, 3))], 1)
+        return {"rotmats": jnp.asarray(r), "sixd": jnp.asarray(rotmat_to_sixd(r).reshape(B, T, -1))}
+    return predict
+
+
+def constant_velocity_motion(n, seed=0, root_speed=(0.01, 0.0, 0.02)):
+    """R_j(t) = R_j(0) exp(t w_j) (constant angular velocity, local frame) and a linear root."""
+    rng = np.random.default_rng(seed)
+    r0 = Rotation.random(J, random_state=seed).as_matrix()
+    w = rng.normal(scale=0.03, size=(J, 3))
+    t = np.arange(n)[:, None, None]
+    turn = Rotation.from_rotvec((t * w).reshape(-1, 3)).as_matrix().reshape(n, J, 3, 3)
+    rot = np.einsum("jab,tjbc->tjac", r0, turn)
+    root = np.arange(n)[:, None] * np.asarray(root_speed)[None]
+    return rot.astype(np.float64), root
+
+
+@pytest.fixture(scope="module")
+def motion():
+    rng = np.random.default_rng(1)
+    seqs, roots = zip(*[smooth_motion(rng, n, J) for n in (90, 70)])
+    return list(seqs), list(roots)
+
+
+# ------------------------------------------------------------------------ the one path
+
+
+def test_random_drop_mask_exact_count_keeps_a_frame():
+    m = random_drop_mask(np.random.default_rng(0), 50, 0.3)
+    assert (m == 0).sum() == 15
+    assert random_drop_mask(np.random.default_rng(0), 10, 0.99).sum() == 1
+    with pytest.raises(ValueError, match="drop_fraction"):
+        TaskSpec("x", drop_fraction=1.0)
+
+
+def test_identity_model_equals_input_for_every_method_schema(motion):
+    seqs, roots = motion
+    model = SequenceModel(identity_predict, 16)
+    rep = evaluate_sequences(seqs, TINY_SKELETON, TaskSpec("d", noise_std=0.05), model=model,
+                             roots=roots)
+    assert set(rep) >= {"input", "slerp", "savgol", "median", "posebert", "num_frames", "task"}
+    assert rep["posebert"]["mpjpe"] == pytest.approx(rep["input"]["mpjpe"], rel=1e-4)
+    assert rep["slerp"]["mpjpe"] == rep["input"]["mpjpe"]  # nothing missing: both are the input
+    assert rep["savgol"]["mpjpe"] < rep["input"]["mpjpe"]
+
+
+@pytest.mark.parametrize("representation", ["keypoints3d", "keypoints3d+2d"])
+def test_keypoint_models_run_on_the_same_path(tmp_path, representation, motion):
+    """A keypoint-input model (untrained) gets inputs from its own encoder; the camera variant
+    places each sequence in front of the camera first and is scored in that frame."""
+    from posebert_jax.config import apply_overrides, load_config
+    from posebert_jax.evaluate import sequence_model
+    from posebert_jax.store import MotionStore
+    from posebert_jax.train import Trainer, resolve_model_config
+    from posebert_jax.skeleton import Skeleton
+    from posebert_jax.store import write_store
+    arms = Skeleton(("Hips", "Spine", "LeftArm", "RightArm"), (-1, 0, 1, 1),
+                    np.array([[0, 1.0, 0], [0, 0.4, 0], [0.2, 0.1, 0], [-0.2, 0.1, 0]]))
+    seqs, roots = motion
+    path = write_store(tmp_path / "s", name="arms", skeleton=arms, fps=30.0, source="test",
+                       sequences=[dict(name=f"s{i}", split=sp, rotmats=r, root_translation=t)
+                                  for i, (r, t, sp) in enumerate(zip(seqs, roots, ("train", "test")))],
+                       extra_manifest={"up_axis": "y"})
+    store = MotionStore.open(path)
+    cfg = apply_overrides(load_config("tiny"), [f"data.store={str(store.path)!r}",
+                                                f"data.representation={representation!r}"])
+    mc = resolve_model_config(cfg, store)
+    trainer = Trainer(cfg, mc, store.skeleton)
+    model = sequence_model(trainer, trainer.init_params, cfg, store.skeleton)
+    assert model.representation == representation and model.camera == representation.endswith("2d")
+    x = model.encode(*model.place(seqs[0], roots[0]), np.ones(len(seqs[0])))
+    assert x.shape == (len(seqs[0]), mc.input_dim)
+    if model.camera:
+        rot, root = model.place(seqs[0], roots[0])
+        assert (root + store.skeleton.offsets[0])[0, 2] > 1.0  # in front of the camera
+    rep = evaluate_sequences(seqs, store.skeleton, TaskSpec("f", drop_fraction=0.3), model=model,
+                             roots=roots)
+    assert np.isfinite(rep["posebert"]["mpjpe"]) and np.isfinite(rep["posebert"]["mpjpe_missing"])
+
+
+def test_frame_step_model_runs_every_phase(motion):
+    seqs, roots = motion
+    model = SequenceModel(identity_predict, 8, frame_step=3)
+    noisy, mask = make_task_input(seqs[0], TaskSpec("d", noise_std=0.05))
+    np.testing.assert_allclose(model.run(noisy, roots[0], mask), noisy, atol=1e-5)
+
+
+# ------------------------------------------------------------------------ drop curve
+
+
+def test_drop_curve_schema_and_rate_zero_equals_input(motion):
+    seqs, roots = motion
+    rows = tasks.drop_curve(seqs, TINY_SKELETON, SequenceModel(identity_predict, 16), roots=roots,
+                            rates=(0.0, 0.3, 0.6))
+    assert [r["rate"] for r in rows] == [0.0, 0.3, 0.6]
+    for r in rows:
+        assert set(r) == {"rate", "nearest", "slerp", "savgol", "median", "posebert", "gain"}
+    r0 = rows[0]  # nothing dropped: every fill method is the input itself
+    assert r0["slerp"] == r0["nearest"]
+    assert r0["posebert"] == pytest.approx(r0["nearest"], rel=1e-4)
+    assert r0["gain"]["slerp"] == 0.0
+    # dropped frames of a smooth motion: slerp fill beats holding the nearest frame
+    assert rows[2]["slerp"] < rows[2]["nearest"]
+    assert rows[2]["gain"]["slerp"] == pytest.approx(1 - rows[2]["slerp"] / rows[2]["nearest"])
+
+
+# ------------------------------------------------------------------------ future prediction
+
+
+def test_velocity_propagation_exact_on_constant_angular_velocity():
+    rot, root = constant_velocity_motion(60)
+    res = tasks.future([rot.astype(np.float32)], TINY_SKELETON, None, roots=[root],
+                       observed=15, horizons=(5, 10, 30), noise_std=0.0, stride=5)
+    assert [r["horizon"] for r in res["rows"]] == [5, 10, 30]
+    for r in res["rows"]:
+        assert set(r) == {"horizon", "posebert", "no_velocity", "velocity"}
+        assert r["posebert"] is None
+        assert r["velocity"] < 1e-3                     # mm: exact up to float32
+        assert r["no_velocity"] > 1.0
+    assert res["rows"][2]["no_velocity"] > res["rows"][0]["no_velocity"]
+
+
+def test_future_posebert_only_where_the_window_fits(motion):
+    seqs, roots = motion
+    model = SequenceModel(identity_predict, 20)        # 15 observed + 5 fits, + 10 does not
+    res = tasks.future(seqs, TINY_SKELETON, model, roots=roots, observed=15, horizons=(5, 10),
+                       noise_std=0.05)
+    assert res["rows"][0]["posebert"] is not None and res["rows"][1]["posebert"] is None
+    assert res["not_measurable"] == [10]
+    # the identity model shows masked frames as zeros -> a degenerate pose, far off
+    assert res["rows"][0]["posebert"] > res["rows"][0]["no_velocity"]
+
+
+# ------------------------------------------------------------------------ in-betweening
+
+
+def test_canonicalised_window_is_centred_and_faces_plus_x():
+    rot, root = constant_velocity_motion(70, seed=3)
+    r, t = rot[None], root[None]
+    cr, ct = tasks.canonicalise_windows(r, t, TINY_SKELETON, n_past=10)
+    fwd = cr[0, 9, 0] @ np.array([0.0, 1.0, 0.0])
+    horiz = fwd[[0, 2]] / np.linalg.norm(fwd[[0, 2]])
+    np.testing.assert_allclose(horiz, [1.0, 0.0], atol=1e-6)
+    p = ct[0] + TINY_SKELETON.offsets[0]
+    np.testing.assert_allclose(p[:, [0, 2]].mean(0), 0.0, atol=1e-9)
+    # only the root changes; the motion's shape (distances between frames' root points) is kept
+    np.testing.assert_array_equal(cr[0, :, 1:], rot[:, 1:])
+    d0 = np.linalg.norm(np.diff(root, axis=0), axis=-1)
+    np.testing.assert_allclose(np.linalg.norm(np.diff(ct[0], axis=0), axis=-1), d0, atol=1e-12)
+
+
+def test_inbetween_interpolation_exact_on_a_slerp_motion_and_schema():
+    rot, root = constant_velocity_motion(150, seed=2)   # geodesic per joint + linear root
+    train = [constant_velocity_motion(120, seed=s) for s in (5, 6)]
+    res = tasks.inbetween([rot], [root], [a for a, _ in train], [b for _, b in train],
+                          TINY_SKELETON, None, lengths=(5, 15, 30))
+    assert res["windows"] == 3                          # starts 0, 40, 80 (+65 < 150)
+    assert [r["length"] for r in res["rows"]] == [5, 15, 30]
+    for r in res["rows"]:
+        assert set(r) == {"length", "posebert", "interp", "zero_vel"} and r["posebert"] is None
+        assert set(r["interp"]) == {"l2q", "l2p", "npss", "mpjpe"}
+        assert r["interp"]["l2q"] < 1e-6 and r["interp"]["l2p"] < 1e-6
+        assert r["interp"]["npss"] < 1e-6 and r["interp"]["mpjpe"] < 1e-6
+        assert r["zero_vel"]["l2p"] > 0.01 and r["zero_vel"]["l2q"] > 0.01
+
+
+def test_inbetween_posebert_rows_where_the_window_fits():
+    rot, root = constant_velocity_motion(100, seed=2)
+    train = constant_velocity_motion(120, seed=5)
+    # the oracle sees the canonicalised windows: compute them the same way
+    w, t = tasks.lafan_windows([rot], [root], 65, 40)
+    cw, _ = tasks.canonicalise_windows(w, t, TINY_SKELETON)
+    model = SequenceModel(oracle_model(cw), 30)         # 10 + 15 + 1 fits, 10 + 30 + 1 does not
+    res = tasks.inbetween([rot], [root], [train[0]], [train[1]], TINY_SKELETON, model,
+                          lengths=(5, 15, 30))
+    pb = [r["posebert"] for r in res["rows"]]
+    assert pb[2] is None and res["not_measurable"] == [30]
+    assert pb[0]["l2q"] < 1e-5 and pb[1]["mpjpe"] < 1e-3  # the oracle's rotations are exact
+
+
+def test_lafan_position_stats_shapes():
+    train = [constant_velocity_motion(120, seed=s) for s in (5, 6)]
+    mean, std = tasks.lafan_position_stats([a for a, _ in train], [b for _, b in train],
+                                           TINY_SKELETON)
+    assert mean.shape == std.shape == (J, 3) and np.all(std > 0)
+
+
+# ------------------------------------------------------------------------ MPVPE
+
+
+def test_mpvpe_on_a_synthetic_smpl_model(tmp_path):
+    from posebert_jax.body_model import body_model_skeleton, load_body_model
+    from posebert_jax.synthetic_models import write_synthetic_smpl
+    path = write_synthetic_smpl(tmp_path / "smpl.pkl")
+    sk = body_model_skeleton(load_body_model(path))
+    rng = np.random.default_rng(0)
+    seqs = [smooth_motion(rng, 40, 24)[0]]
+    res = tasks.mpvpe(seqs, sk, SequenceModel(identity_predict, 16), path)
+    assert res["vertices"] == 6890 and set(res) >= {"input", "savgol", "posebert"}
+    assert res["posebert"] == pytest.approx(res["input"], rel=1e-3)
+    assert res["input"] > 0
+    with pytest.raises(ValueError, match="joints"):
+        tasks.mpvpe([smooth_motion(rng, 20, J)[0]], TINY_SKELETON, None, path)
+
+
+# ------------------------------------------------------------------------ report + CLI
+
+
+def test_run_tasks_and_write_report(tmp_path):
+    from posebert_jax.reports import write_report
+    from posebert_jax.store import MotionStore
+    store = MotionStore.open(write_tiny_store(tmp_path / "s", lengths=(300, 120, 200, 60)))
+    res = tasks.run_tasks(SequenceModel(identity_predict, 48), store, rates=(0.0, 0.5),
+                          log=lambda s: None)
+    assert {"denoise", "fill", "drop_curve", "future", "future_clean", "inbetween"} <= set(res)
+    md = write_report(res, tmp_path / "rep")
+    for f in ("report.json", "report.md", "drop_curve.png", "per_frame.png", "future.png",
+              "skeleton_strip.png"):
+        assert (tmp_path / "rep" / f).stat().st_size > 0
+    data = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert [r["rate"] for r in data["drop_curve"]] == [0.0, 0.5]
+    assert data["inbetween"][0]["posebert"]["l2p"] > 0
+    assert "Frame-drop curve" in md.read_text() and "goals" in data
+    with pytest.raises(FileExistsError):
+        write_report(res, tmp_path / "rep")
+
+
+def test_cli_evaluate_writes_a_report_and_refuses_to_overwrite(tmp_path, capsys):
+    from posebert_jax.cli import main
+    store = write_tiny_store(tmp_path / "store")
+    run = tmp_path / "run"
+    assert main(["train", "--config", "tiny", "--workdir", str(run), "--no-progress", "--set",
+                 f"data.store={store!r}", "train.steps=4", "train.eval_every=2"]) == 0
+    args = ["evaluate", "--workdir", str(run), "--observed", "4", "--horizons", "2", "4", "20"]
+    assert main(args + ["--splits", "test", "cross_clip", "--json", str(tmp_path / "r.json")]) == 0
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert {"test_denoise", "test_fill", "cross_clip_denoise", "cross_clip_fill", "drop_curve",
+            "future", "future_clean", "inbetween", "goals"} <= set(res)
+    assert all(np.isfinite(res[k]["posebert"]["mpjpe"]) for k in ("test_denoise", "cross_clip_fill"))
+    fut = {r["horizon"]: r["posebert"] for r in res["future"]}
+    assert fut[2] is not None and fut[20] is None      # window 8: 4 + 20 does not fit
+    assert all(r["posebert"] is None for r in res["inbetween"])
+    assert (run / "report.md").exists() and (run / "drop_curve.png").exists()
+    capsys.readouterr()
+    assert main(args) == 2                              # the report is there: not overwritten
+    assert "--force" in capsys.readouterr().err
+    assert main(["evaluate", "--workdir", str(run), "--task", "denoise", "--no-report"]) == 0
+    assert main(["evaluate", "--workdir", str(tmp_path / "nothing")]) == 2
