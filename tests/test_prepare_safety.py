@@ -9,7 +9,6 @@
   whose sequences are all shorter than the training window.
 Every input is generated here.
 """
-import json
 import logging
 import subprocess
 import sys
@@ -20,7 +19,6 @@ import numpy as np
 import pytest
 
 from posebert_jax import cli
-from posebert_jax import store as store_mod
 from posebert_jax.bvh import load_bvh
 from posebert_jax.motion import MocapFormatError
 from posebert_jax.skeleton import Skeleton
