@@ -171,6 +171,43 @@ def _to_device(batch: dict) -> dict:
     return {k: jnp.asarray(v) for k, v in batch.items()}
 
 
+class MetricsLog:
+    """Appends JSON lines to workdir/metrics.jsonl (and TensorBoard when tensorboardX exists)."""
+
+    def __init__(self, workdir: Path):
+        self.path = workdir / "metrics.jsonl"
+        self._tb = None
+        try:  # optional
+            from tensorboardX import SummaryWriter
+            self._tb = SummaryWriter(str(workdir / "tb"))
+        except Exception:
+            pass
+
+    def write(self, step: int, kind: str, metrics: dict):
+        with self.path.open("a") as f:
+            f.write(json.dumps({"step": step, "kind": kind, **metrics}) + "\n")
+        if self._tb is not None:
+            for k, v in metrics.items():
+                self._tb.add_scalar(f"{kind}/{k}", v, step)
+
+    def close(self):
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _truncate_metrics(workdir: Path, step: int) -> None:
+    """Drops metrics logged after `step` (a resumed run logs those steps again)."""
+    rows = read_metrics(workdir)
+    if any(r["step"] > step for r in rows):
+        (workdir / "metrics.jsonl").write_text(
+            "".join(json.dumps(r) + "\n" for r in rows if r["step"] <= step))
+
+
+def read_metrics(workdir: str | Path) -> list[dict]:
+    path = Path(workdir) / "metrics.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
 def make_val_batches(cfg: Config, store: MotionStore, num_batches: int = 8) -> list[dict]:
     """A fixed set of perturbed validation batches (same seed every time: comparable losses)."""
     split = cfg.train.eval_split
@@ -188,79 +225,10 @@ def make_val_batches(cfg: Config, store: MotionStore, num_batches: int = 8) -> l
 
 def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore | None = None,
                        progress: bool = True) -> dict:
-@dataclasses.dataclass
-class LoopState:
-    """The loop's state besides parameters and optimizer state, saved whole in every checkpoint
-    (run.json) so that a resumed run takes every decision the uninterrupted one would."""
-    step: int = 0                      # steps trained
-    evals_since_best: int = 0          # validations since the best one (early stopping)
-    best_val_loss: float | None = None
-    best_step: int | None = None       # the step of the best validation (best/<step> when kept)
-    stopped: str | None = None         # why the run stopped before train.steps; None while it runs
-    pending: list = dataclasses.field(default_factory=list)  # step metrics not yet logged
-
-    def to_json(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        # [value, dtype] so a resumed run averages the very same numbers
-        d["pending"] = [{k: [float(v), np.asarray(v).dtype.name] for k, v in m.items()}
-                        for m in jax.device_get(self.pending)]
-        return d
-
-    @classmethod
-    def from_json(cls, d: dict) -> "LoopState":
-        pending = [{k: np.asarray(v, dtype=jnp.dtype(t)) for k, (v, t) in m.items()}
-                   for m in d.get("pending", [])]
-        return cls(**{**d, "pending": pending})
-
-
-def _has_run_files(workdir: Path) -> bool:
-    return any((workdir / n).exists() for n in ("checkpoints", "best", "config.json", METRICS_NAME))
-
-
-def _resume(workdir: Path, cfg: Config, cfg_dict: dict, trainer: Trainer, ckpt: RunCheckpointer,
-            data_iter) -> tuple[LoopState, TrainState]:
-    """The (loop state, train state) to continue from: the newest intact checkpoint, or a fresh
-    start when none was committed (files of an interrupted first save are replaced as the run
-    reaches them again). Damaged checkpoints are moved aside to <step>.damaged, never deleted."""
-    state = trainer.init_state()
-    if not cfg.ckpt.resume and _has_run_files(workdir):
-        raise CheckpointError(f"{workdir} already holds a run and ckpt.resume is off: choose a new "
-                              "work dir (nothing was changed)")
-    if not ckpt.steps():
-        if ckpt.steps(best=True):
-            log.info("%s: no checkpoint was committed (interrupted before the first save): "
-                     "starting from step 0", workdir)
-        return LoopState(), state
-    restored, damaged = ckpt.restore_newest(trainer.checkpoint_tree(state), config=cfg_dict)
-    for folder, _ in damaged:
-        log.warning("moved the damaged %s to %s", folder, ckpt.set_aside(folder))
-    try:
-        loop = LoopState.from_json(restored.run["loop"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{restored.folder}/run.json: not a loop state ({e})") from e
-    if cfg.ckpt.keep_best and loop.best_step is not None:
-        try:
-            verify(ckpt.folder(loop.best_step, best=True))
-        except CheckpointError as e:
-            raise CheckpointError(
-                f"{e} (the best checkpoint {restored.folder} refers to): set ckpt.keep_best=False "
-                f"to continue without it, or train in a new work dir") from e
-    if restored.run.get("iterator"):
-        data_iter.set_state(restored.run["iterator"])
-    tree = restored.state
-    log.info("resumed %s at step %d", workdir, loop.step)
-    return loop, TrainState(tree["params"], tree["opt_state"], loop.step)
-
-
     """Trains `cfg` in `workdir` (resuming from its latest checkpoint when there is one).
 
-    Everything that can reject the config (store, model, data pipeline) runs before the work dir
-    is created; the work dir is locked for the run (a second `train` on it is refused).
-
-    Returns {"trainer", "params" (best/ by validation when kept, else the last), "last_params",
-    "model_config", "config" (resolved), "steps" (steps trained), "best_step", "best_val_loss"
-    (None without validation), "stopped" (why it stopped early, or None), "history"
-    (metrics.jsonl rows), "seconds" (this call's training time), "ms_per_step"}.
+    Returns {"trainer", "params" (best by validation when kept, else last), "last_params",
+    "model_config", "steps", "best_step", "best_val_loss", "history", "seconds", "ms_per_step"}.
     """
     workdir = Path(workdir)
     if store is None:
@@ -274,7 +242,8 @@ def _resume(workdir: Path, cfg: Config, cfg_dict: dict, trainer: Trainer, ckpt: 
     cfg = dataclasses.replace(cfg, model=model_cfg)
     cfg_dict = to_dict(cfg)
     trainer = Trainer(cfg, model_cfg, store.skeleton)
-    dp = parallel.setup(cfg.train.devices, cfg.train.batch_size)  # batch split over the devices
+    ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best)
+
     ds = data_lib.make_train_dataset(
         store, cfg.data.train_split, window=cfg.data.window, batch_size=cfg.train.batch_size,
         seed=cfg.train.seed, data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=cfg.augment,
