@@ -373,6 +373,106 @@ def run_study(study: Study, out: str | Path, *, jobs: int = 1, extra: list[str] 
     return [statuses[point_name(p)] for p in study.points if point_name(p) in statuses]
 
 
+def vmap_groups(study: Study, points: list[dict], k: int, extra: list[str] = ()) -> list[list[dict]]:
+    """Points grouped (in study order, at most k a group) by everything but the values a
+    vmapped program lets differ (multirun.VMAPPABLE_*); a point alone in its group runs alone."""
+    from posebert_jax.config import apply_overrides, load_config
+    from posebert_jax.multirun import group_key
+    base = load_config(study.base)
+    groups: dict[str, list[dict]] = {}
+    for p in points:
+        groups.setdefault(group_key(apply_overrides(base, point_overrides(study, p, extra))), []).append(p)
+    return [g[i:i + k] for g in groups.values() for i in range(0, len(g), k)]
+
+
+def _launch_group(study: Study, group: list[dict], out: Path, extra: list[str],
+                  env: dict | None = None) -> list[PointStatus]:
+    if len(group) == 1:
+        return [_launch_point(study, group[0], out / point_name(group[0]), extra, env)]
+    wds = [out / point_name(p) for p in group]
+    for wd in wds:
+        wd.mkdir(parents=True, exist_ok=True)
+    spec = [{"workdir": str(wd), "name": wd.name, "point": p,
+             "overrides": point_overrides(study, p, extra)} for p, wd in zip(group, wds)]
+    cmd = [sys.executable, "-m", "posebert_jax.sweep", "_group", "--config", study.base,
+           "--spec", json.dumps(spec, default=repr)]
+    log_path = wds[0] / LOG_FILE
+    t0 = time.perf_counter()
+    with log_path.open("a") as log:
+        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} vmapped group of {len(group)}: "
+                  f"{[wd.name for wd in wds]}\n")
+        log.flush()
+        rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT,
+                             env={**os.environ, **(env or {})})
+    dt = time.perf_counter() - t0
+    for wd in wds[1:]:
+        (wd / LOG_FILE).write_text(f"trained in a vmapped group; log: {log_path}\n")
+    return [PointStatus(wd.name, p, wd, "done", dt) if rc == 0 and (wd / RESULT_FILE).exists()
+            else PointStatus(wd.name, p, wd, "failed", dt, f"exit {rc}; {log_path}: {_tail(log_path, 3)}")
+            for p, wd in zip(group, wds)]
+
+
+def run_study_vmapped(study: Study, out: str | Path, *, k: int, extra: list[str] = (),
+                      only: list[str] | None = None, progress: bool = True,
+                      env: dict | None = None) -> list[PointStatus]:
+    """Like run_study, with unfinished points that differ only in vmappable values trained k at
+    a time in one program (posebert_jax.multirun), one group per process, groups one by one."""
+    from tqdm.auto import tqdm
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    statuses, todo = {}, []
+    for p in study.points:
+        name = point_name(p)
+        if only and name not in only and study.label(p) not in only:
+            continue
+        if (out / name / RESULT_FILE).exists():
+            statuses[name] = PointStatus(name, p, out / name, "skipped")
+        else:
+            todo.append(p)
+    groups = vmap_groups(study, todo, k, list(extra))
+    bar = tqdm(total=len(todo), disable=not progress, desc=f"sweep {study.name} (vmap {k})", unit="point")
+    for g in groups:
+        for s in _launch_group(study, g, out, list(extra), env):
+            statuses[s.name] = s
+            bar.update(1)
+            bar.write(f"{s.name}: {s.status} in {s.seconds:.0f}s" + (f" ({s.error})" if s.error else ""))
+    bar.close()
+    return [statuses[point_name(p)] for p in study.points if point_name(p) in statuses]
+
+
+def _group_main(argv: list[str]) -> int:
+    """Trains one vmapped group (the --spec JSON list) and scores every member."""
+    from posebert_jax.config import apply_overrides, load_config
+    from posebert_jax.multirun import train_vmapped
+    p = argparse.ArgumentParser(prog="python -m posebert_jax.sweep _group")
+    p.add_argument("--config", required=True)
+    p.add_argument("--spec", required=True)
+    a = p.parse_args(argv)
+    import logging
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("absl").setLevel(logging.WARNING)
+    spec = json.loads(a.spec)
+    base = load_config(a.config)
+    t0 = time.perf_counter()
+    res = train_vmapped([apply_overrides(base, m["overrides"]) for m in spec],
+                        [m["workdir"] for m in spec], progress=False)
+    train_s = time.perf_counter() - t0
+    for m, r in zip(spec, res):
+        wd = Path(m["workdir"])
+        vals = [h for h in r["history"] if h.get("kind") == "val"]
+        result = {"name": m["name"], "point": m["point"], "overrides": m["overrides"],
+                  "config": a.config, "steps": r["steps"], "best_step": r["best_step"],
+                  "best_val_loss": r["best_val_loss"],
+                  "last_val_loss": vals[-1]["loss"] if vals else None,
+                  "ms_per_step": r["ms_per_step"], "train_seconds": train_s,
+                  "wall_seconds": time.perf_counter() - t0, "stopped": r["stopped"],
+                  "vmapped_members": len(spec), "scores": score_workdir(wd),
+                  "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        _atomic_write(wd / RESULT_FILE, json.dumps(result, indent=2, default=str) + "\n")
+        print(json.dumps({k: v for k, v in result.items() if k != "scores"}, default=str))
+    return 0
+
+
 # ------------------------------------------------------------------------- aggregation
 COLUMNS = ("label", "name", "status", "steps", "best_step", "best_val_loss", "denoise_mpjpe",
            "denoise_pa_mpjpe", "denoise_accel", "fill_mpjpe", "fill_missing_mpjpe", "fill_accel",
@@ -687,9 +787,8 @@ def main(args) -> int:
     failed = []
     if not args.aggregate:
         if args.vmap and args.vmap > 1:
-            from posebert_jax import multirun
-            statuses = multirun.run_study_vmapped(study, out, k=args.vmap, extra=extra,
-                                                  only=args.only, progress=not args.no_progress)
+            statuses = run_study_vmapped(study, out, k=args.vmap, extra=extra, only=args.only,
+                                         progress=not args.no_progress)
         else:
             statuses = run_study(study, out, jobs=args.jobs, extra=extra, only=args.only,
                                  progress=not args.no_progress)
@@ -722,4 +821,6 @@ def _point_main(argv: list[str]) -> int:
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "_point":
         sys.exit(_point_main(sys.argv[2:]))
+    if len(sys.argv) > 1 and sys.argv[1] == "_group":
+        sys.exit(_group_main(sys.argv[2:]))
     sys.exit("usage: posebert-jax sweep STUDY.py (this module's entry point is internal)")

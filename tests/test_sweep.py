@@ -80,7 +80,11 @@ def test_override_strings_parse_back_to_the_values():
 @pytest.mark.parametrize("path", EXPERIMENTS, ids=lambda p: p.stem)
 def test_every_study_expands_to_valid_train_commands(path, tmp_path):
     study = sweep.load_study(path)
-    assert study.points and study.doc
+    assert study.doc and (study.points or study.search)
+    if study.search:  # a search space: every corner of it must be a valid config
+        for pick in (0, -1):
+            point = {k: (v[1][pick] if v[0] == "cat" else v[1 + (pick != 0)]) for k, v in study.search.items()}
+            apply_overrides(load_config(study.base), sweep.point_overrides(study, point))
     cmds = [sweep.train_command(study, p, tmp_path / sweep.point_name(p)) for p in study.points]
     assert len(set(cmds)) == len(cmds)
     base = load_config(study.base)
@@ -260,3 +264,45 @@ def test_no_positional_encoding_makes_the_model_order_blind():
     learned = PoseBERT(base.__class__(**{**base.__dict__, "dropout": 0.0}), rngs=nnx.Rngs(0))
     a, b = learned(x, mask)["rotmats"], learned(x[:, perm], mask[:, perm])["rotmats"]
     assert not np.allclose(np.asarray(a)[:, perm], np.asarray(b), atol=1e-4)
+
+
+def test_vmap_groups_split_on_shapes_not_on_seed_or_lr():
+    study = sweep.Study("s", Path("s.py"), "tiny", {"data.store": "x"}, [])
+    pts = [{"train.seed": s, "optim.lr": lr} for s in range(3) for lr in (1e-3, 2e-3)]
+    pts += [{"model.depth": 1, "train.seed": 0}, {"model.depth": 1, "train.seed": 1},
+            {"mask.noise_std": 0.1}]
+    groups = sweep.vmap_groups(study, pts, k=4)
+    assert [len(g) for g in groups] == [4, 3, 2]
+    assert groups[0] == pts[:4] and groups[1] == pts[4:6] + [pts[8]]
+    assert groups[2] == pts[6:8]
+
+
+def test_vmapped_sweep_writes_lone_run_dirs(store_path, tmp_path):
+    pts = [{"train.seed": 0}, {"train.seed": 1, "optim.lr": 0.002}]
+    study = sweep.load_study(_write_study(tmp_path / "s.py", store_path, pts))
+    st = sweep.run_study_vmapped(study, tmp_path / "out", k=2, progress=False, env=FAST_ENV)
+    assert [s.status for s in st] == ["done", "done"], [s.error for s in st]
+    rows = sweep.collect_results(study, tmp_path / "out")
+    assert all(r["steps"] == 6 and r["fill_mpjpe"] > 0 for r in rows)
+    res = json.loads((tmp_path / "out" / sweep.point_name(pts[1]) / sweep.RESULT_FILE).read_text())
+    assert res["vmapped_members"] == 2
+    assert rows[0]["best_val_loss"] != rows[1]["best_val_loss"]
+
+
+def test_optuna_search_shares_one_study_through_a_journal(store_path, tmp_path):
+    optuna = pytest.importorskip("optuna", reason="the search mode needs the optional extra [sweep]")
+    path = _write_study(tmp_path / "s.py", store_path, [])
+    path.write_text(path.read_text().replace("def get_sweep():", "def _unused():")
+                    + "\nSEARCH = {'optim.lr': ('log', 1e-4, 1e-2), 'model.depth': ('int', 1, 2)}\n")
+    study = sweep.load_study(path)
+    journal = tmp_path / "j.journal"
+    sweep.search(study, tmp_path / "out", trials=1, storage=str(journal), env=FAST_ENV,
+                 progress=False, poll_s=0.2)
+    again = sweep.search(study, tmp_path / "out", trials=1, storage=str(journal), env=FAST_ENV,
+                         progress=False, poll_s=0.2)  # a second worker joins the same study
+    assert len(again.trials) == 2 and journal.stat().st_size > 0
+    done = [t for t in again.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert done and all(t.intermediate_values for t in done)  # the val curve was reported
+    for t in done:
+        res = json.loads((Path(t.user_attrs["workdir"]) / sweep.RESULT_FILE).read_text())
+        assert t.value == pytest.approx(res["best_val_loss"])
