@@ -238,14 +238,15 @@ class SequenceModel:
         return _batched(self.predict_fn, x, m, batch_size)["rotmats"][:, :L].astype(np.float32)
 
 
-def sequence_model(trainer, params, cfg, skeleton) -> SequenceModel:
-    """The `SequenceModel` of a trained (trainer, params, config) on `skeleton` (the store's)."""
+def sequence_model(trainer, params, cfg, skeleton, *, up_axis: str | None = None) -> SequenceModel:
+    """The `SequenceModel` of a trained (trainer, params, config) on `skeleton` (the store's);
+    up_axis: the store's (its manifest's "up_axis"), used by the camera placement."""
     from posebert_jax.data import InputEncoder
     d = cfg.data
     enc = None
     if d.representation != "rotations" or d.use_camera:
         enc = InputEncoder(d.representation, skeleton, focal=d.focal, image_size=d.image_size)
-    up = cfg.augment.up_axis or "y"
+    up = cfg.augment.up_axis or up_axis or "y"
     return SequenceModel(functools.partial(trainer.predict, params), d.window, encoder=enc,
                          camera=d.use_camera, root_offset=tuple(np.asarray(skeleton.offsets[0]).tolist()),
                          up_axis=up, frame_step=int(getattr(d, "frame_step", 1)))
@@ -378,7 +379,8 @@ def load_sequence_model(workdir, *, best: bool = True, store=None):
     from posebert_jax.train import load_trained
     trainer, params, cfg = load_trained(workdir, best=best)
     store = MotionStore.open(store or cfg.data.store)
-    return sequence_model(trainer, params, cfg, store.skeleton), cfg, store
+    up = (getattr(store, "manifest", None) or {}).get("up_axis")
+    return sequence_model(trainer, params, cfg, store.skeleton, up_axis=up), cfg, store
 
 
 def evaluate_workdir(workdir, *, store=None, splits=("test",), tasks=(DENOISE, FILL),

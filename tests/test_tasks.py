@@ -277,3 +277,16 @@ def test_cli_evaluate_writes_a_report_and_refuses_to_overwrite(tmp_path, capsys)
     assert "--force" in capsys.readouterr().err
     assert main(["evaluate", "--workdir", str(run), "--task", "denoise", "--no-report"]) == 0
     assert main(["evaluate", "--workdir", str(tmp_path / "nothing")]) == 2
+
+
+def test_quick_tasks_fit_the_window_for_the_demo(tmp_path):
+    from posebert_jax.store import MotionStore
+    store = MotionStore.open(write_tiny_store(tmp_path / "s", lengths=(300, 120, 200, 60)))
+    res = tasks.quick_tasks(SequenceModel(identity_predict, 16), store)
+    assert len(res["drop_curve"]) == 10 and "_plot" not in res
+    assert res["future_info"]["observed"] == 8
+    assert [r["horizon"] for r in res["future"]] == [1, 5, 8]
+    assert all(r["posebert"] is not None for r in res["future"] + res["future_clean"])
+    ib = {r["length"]: r["posebert"] for r in res["inbetween"]}
+    assert ib[5] is not None and ib[15] is None and ib[30] is None  # 10 + 5 + 1 = 16 fits
+    json.dumps(res)  # JSON-ready as it is
