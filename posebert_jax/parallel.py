@@ -30,12 +30,15 @@ what they were.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
+from functools import partial
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 
@@ -83,12 +86,59 @@ def initialize_distributed(coordinator: str | None = None, num_processes: int | 
             f"host, or run under SLURM / Open MPI with --distributed") from e
     log.info("process %d of %d, %d local of %d devices", jax.process_index(), jax.process_count(),
              jax.local_device_count(), jax.device_count())
+    # a first collective while every process is here: CPU (gloo) collectives give up when the
+    # processes reach their first one more than 30 s apart (e.g. compiling at different speeds)
+    sync("posebert-jax start")
     return True
 
 
 def is_primary() -> bool:
-    """True on the process that writes the run's files (config.json, metrics.jsonl)."""
+    """True on the process that writes the run's files (config.json, metrics.jsonl, checkpoint
+    folders); with one process, always."""
     return jax.process_index() == 0
+
+
+def on_primary(context):
+    """`context` (e.g. the work dir lock) on the primary process, a no-op context elsewhere."""
+    return context if is_primary() else contextlib.nullcontext()
+
+
+class NullLog:
+    """Stands in for the metrics log on the processes that do not write files."""
+
+    def write(self, *args, **kwargs) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def sync(name: str) -> None:
+    """Waits until every process reaches the barrier `name` (same order everywhere); no-op with
+    one process."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        multihost_utils.sync_global_devices(name)
+
+
+def _global_copy(sharding: NamedSharding, x):
+    """One global array of `sharding` from a value every process holds whole (kept as it is
+    when it already has that sharding)."""
+    if isinstance(x, jax.Array) and x.sharding == sharding:
+        return x
+    return jax.make_array_from_process_local_data(sharding, np.asarray(x), np.shape(x))
+
+
+def global_tree(tree: Any) -> Any:
+    """Several processes: every host-local leaf (NumPy, or a jax.Array on this process's devices
+    only) -> one array replicated over all devices, the only kind Orbax saves or restores
+    collectively. Every process must hold the same values. One process: `tree` unchanged."""
+    if jax.process_count() == 1:
+        return tree
+    mesh = jax.make_mesh((jax.device_count(),), (DATA_AXIS,), axis_types=(AxisType.Auto,))
+    rep = NamedSharding(mesh, PartitionSpec())
+    return jax.tree.map(lambda x: x if isinstance(x, jax.Array) and not x.is_fully_addressable
+                        else _global_copy(rep, x), tree)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,15 +188,14 @@ class DataParallel:
             return tree
         if self.process_count == 1:
             return jax.device_put(tree, self.replicated)
-        return jax.tree.map(lambda x: jax.make_array_from_process_local_data(
-            self.replicated, np.asarray(x), np.shape(x)), tree)
+        return jax.tree.map(partial(_global_copy, self.replicated), tree)
 
     def put_batch(self, batch: dict, *, same_on_every_process: bool = False) -> dict:
         """Per-process NumPy rows (local_batch, ...) -> global arrays (global_batch, ...), batch
         axis sharded over the devices. `same_on_every_process`: every process holds the whole
         global batch (the fixed validation batches) and keeps only its devices' rows."""
         if not self.active:
-            return {k: jax.numpy.asarray(v) for k, v in batch.items()}
+            return {k: jnp.asarray(v) for k, v in batch.items()}
         want = self.global_batch if same_on_every_process else self.local_batch
         rows = {np.shape(v)[0] for v in batch.values()}
         if rows != {want}:
@@ -191,11 +240,11 @@ def setup(devices: int, global_batch: int) -> DataParallel:
                           f"{total} devices (set train.devices=0)")
     n = devices or total
     if global_batch % n:
-        lo, hi = (global_batch // n) * n, -(-global_batch // n) * n
+        near = sorted({max(n, (global_batch // n) * n), -(-global_batch // n) * n})
         raise ConfigError(
             f"train.batch_size={global_batch} is not divisible by the {n} devices in use "
-            f"(train.devices={devices}): choose a multiple of {n} (e.g. {lo or hi} or {hi}) or "
-            f"train on fewer devices")
+            f"(train.devices={devices}): choose a multiple of {n} (e.g. "
+            f"{' or '.join(map(str, near))}) or train on fewer devices")
     if n == total:  # make_mesh orders devices so that each process owns one contiguous block
         mesh = jax.make_mesh((n,), (DATA_AXIS,), axis_types=(AxisType.Auto,))
     else:
