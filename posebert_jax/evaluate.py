@@ -272,14 +272,19 @@ def positions_from_rotmats(rotmats: np.ndarray, skeleton: Skeleton) -> np.ndarra
     return np.asarray(_root_at_origin_fk(skeleton)(jnp.asarray(rotmats, jnp.float32)))
 
 
-def _summary(preds, pred_positions, gts, gt_positions, valids=None) -> dict:
-    """Frame-weighted mean of per-sequence metrics (so accelerations never span two clips)."""
+def _summary(preds, pred_positions, gts, gt_positions, valids=None, *, full: bool = True) -> dict:
+    """Frame-weighted mean of per-sequence metrics (so accelerations never span two clips);
+    full=False: MPJPE (mm) only, the cheap summary of a curve's many points."""
     per, weights = [], []
     for k, (pred, pos, gt, gt_pos) in enumerate(zip(preds, pred_positions, gts, gt_positions)):
         v = None if valids is None else valids[k]
         if v is not None and v.sum() == 0:
             continue
-        per.append(metrics.pose_metrics(pos, gt_pos, v, pred_rotmats=pred, gt_rotmats=gt))
+        if full:
+            per.append(metrics.pose_metrics(pos, gt_pos, v, pred_rotmats=pred, gt_rotmats=gt))
+        else:
+            per.append({"mpjpe": 1000.0 * metrics.mpjpe(pos, gt_pos, v),
+                        "frames": float(len(pos) if v is None else np.sum(v))})
         weights.append(per[-1].pop("frames"))
     if not per:
         return {}
@@ -318,7 +323,7 @@ def evaluate_sequences(sequences: list[np.ndarray], skeleton: Skeleton, task: Ta
                        roots: list[np.ndarray] | None = None,
                        methods=("input", "slerp", "savgol", "median", "posebert"),
                        savgol_window: int = 9, savgol_order: int = 2,
-                       return_outputs: bool = False) -> dict:
+                       return_outputs: bool = False, full_metrics: bool = True) -> dict:
     """Metrics (mm, degrees) of every method in `methods` on clean (N, J, 3, 3) sequences.
 
     model: a `SequenceModel` (any representation); or predict_fn + window, the shorthand for a
@@ -326,7 +331,8 @@ def evaluate_sequences(sequences: list[np.ndarray], skeleton: Skeleton, task: Ta
     them; zeros if None). "input" for missing frames is the nearest visible frame (what a
     pipeline without PoseBERT would show). Metrics cover all frames and, with dropped frames,
     also the missing ones only (`*_missing`). return_outputs adds "outputs": per method the list
-    of predicted rotations, plus "gt" and "masks" (for plots; not JSON).
+    of predicted rotations, plus "gt" and "masks" (for plots; not JSON). full_metrics=False
+    scores MPJPE only.
     """
     model = _as_model(model, predict_fn, window)
     rows: dict[str, list] = {m: [] for m in methods}
@@ -349,9 +355,10 @@ def evaluate_sequences(sequences: list[np.ndarray], skeleton: Skeleton, task: Ta
         if not preds:
             continue
         pos = [positions_from_rotmats(p, skeleton) for p in preds]  # once, for both summaries
-        report[name] = _summary(preds, pos, gts, gt_pos)
+        report[name] = _summary(preds, pos, gts, gt_pos, full=full_metrics)
         if task.drop_fraction > 0:
-            miss = _summary(preds, pos, gts, gt_pos, [(m == 0).astype(np.float32) for m in masks])
+            miss = _summary(preds, pos, gts, gt_pos, [(m == 0).astype(np.float32) for m in masks],
+                            full=full_metrics)
             report[name].update({f"{k}_missing": v for k, v in miss.items() if k != "accel"})
     report["num_frames"] = int(sum(len(g) for g in gts))
     report["task"] = dataclasses.asdict(task)

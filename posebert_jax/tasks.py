@@ -67,7 +67,8 @@ def drop_curve(sequences, skeleton: Skeleton, model: SequenceModel | None, *, ro
     for r in rates:
         task = TaskSpec(f"drop{int(round(100 * r))}", noise_std=noise_std, drop_fraction=float(r),
                         drop_mode="random", seed=seed)
-        res = evaluate_sequences(sequences, skeleton, task, model=model, roots=roots)
+        res = evaluate_sequences(sequences, skeleton, task, model=model, roots=roots,
+                                 full_metrics=False)
         row = {"rate": float(r)}
         for m in DROP_METHODS:
             key = "input" if m == "nearest" else m

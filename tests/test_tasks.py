@@ -290,3 +290,15 @@ def test_quick_tasks_fit_the_window_for_the_demo(tmp_path):
     ib = {r["length"]: r["posebert"] for r in res["inbetween"]}
     assert ib[5] is not None and ib[15] is None and ib[30] is None  # 10 + 5 + 1 = 16 fits
     json.dumps(res)  # JSON-ready as it is
+
+
+def test_mpjpe_only_summary_equals_the_full_one(motion):
+    seqs, roots = motion
+    task = TaskSpec("f", noise_std=0.05, drop_fraction=0.4)
+    full = evaluate_sequences(seqs, TINY_SKELETON, task, methods=("input", "slerp"))
+    fast = evaluate_sequences(seqs, TINY_SKELETON, task, methods=("input", "slerp"),
+                              full_metrics=False)
+    for m in ("input", "slerp"):
+        assert set(fast[m]) == {"mpjpe", "frames", "mpjpe_missing", "frames_missing"}
+        for k in ("mpjpe", "mpjpe_missing"):
+            assert fast[m][k] == pytest.approx(full[m][k], rel=1e-9)
