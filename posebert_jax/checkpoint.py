@@ -1,115 +1,217 @@
-"""Orbax checkpoints of a training run: model parameters, optimizer state, step, data-iterator
-state and the resolved config, every N steps, keeping the last k plus the best by validation loss.
+"""Checkpoints of a training run, checksummed when written and verified before every restore.
 
 Layout under a work dir::
 
-    workdir/checkpoints/<step>/{state,data,config,metrics}   last `keep` checkpoints
-    workdir/best/<step>/{state,data,config,metrics}          the one with the lowest val loss
+    workdir/checkpoints/<step>/   the last `keep` checkpoints
+    workdir/best/<step>/          the best by validation loss (the one the newest checkpoint names;
+                                  a newer best waits there for the next checkpoint to commit it)
 
-A checkpoint that fails to restore (truncated, corrupted, or made by an incompatible config)
-raises `CheckpointError` naming the folder; nothing is written before a restore has succeeded,
-so a bad checkpoint is never overwritten by the run that tried to read it.
+and inside each step folder::
+
+    state/          Orbax pytree: {"params", "opt_state", "step"}
+    run.json        the loop's state (step, best so far, early-stop count, ...), data iterator
+    config.json     the resolved config
+    MANIFEST.json   size + sha256 of every other file; written last
+
+A step folder is built as a hidden `.<step>.partial` and renamed into place once its manifest is
+on disk, so a folder named `<step>` is complete. `restore` re-hashes every file first: a flipped
+bit, a zeroed block or a truncated file is a `CheckpointError` naming the folder and file, and
+nothing is read from it. The training loop then falls back to the newest intact checkpoint
+(`restore_newest`), moving the damaged folder aside to `<step>.damaged` (kept, never deleted).
+A folder without a manifest (written before checkpoints carried checksums) cannot be verified and
+is refused, with that reason.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import os
+import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from posebert_jax.workdir import fsync_dir, read_json, write_json
+
 log = logging.getLogger(__name__)
+
+MANIFEST = "MANIFEST.json"
+FORMAT = "posebert-jax checkpoint"
+VERSION = 1
 
 
 class CheckpointError(RuntimeError):
-    """A checkpoint folder that cannot be restored into the current run."""
+    """A checkpoint folder that cannot be written, verified or restored into the current run."""
+
+
+class Restored(NamedTuple):
+    step: int
+    state: Any          # pytree shaped like the `state_like` given to restore
+    run: dict           # run.json: {"loop": ..., "iterator": ...}
+    config: dict        # the config the checkpoint was saved with
+    folder: Path
 
 
 def _abstract(tree):
     return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
 
 
-class RunCheckpointer:
-    """Saves and restores (state pytree, data-iterator state, config dict) for one work dir.
+def _files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.rglob("*") if p.is_file() and p.name != MANIFEST)
 
-    `state` is any pytree of arrays (params, optimizer state, step); `data_state` and `config`
-    are JSON-serialisable dicts.
+
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as f:
+        digest = hashlib.file_digest(f, "sha256").hexdigest()
+        os.fsync(f.fileno())  # the bytes hashed are the bytes on disk
+    return digest
+
+
+# Write points of a save, module functions so tests can inject a crash or a full disk at each.
+def _write_state(path: Path, tree) -> None:
+    ocp.Checkpointer(ocp.StandardCheckpointHandler()).save(path, args=ocp.args.StandardSave(tree))
+
+
+def _write_manifest(folder: Path, step: int) -> None:
+    files = {str(p.relative_to(folder)): {"size": p.stat().st_size, "sha256": _sha256(p)}
+             for p in _files(folder)}
+    for d in sorted({p.parent for p in _files(folder)}, key=lambda d: -len(d.parts)):
+        fsync_dir(d)
+    write_json(folder / MANIFEST, {"format": FORMAT, "version": VERSION, "step": step, "files": files})
+
+
+def _commit(partial: Path, final: Path) -> None:
+    os.rename(partial, final)
+    fsync_dir(final.parent)
+
+
+def _remove(folder: Path) -> None:
+    """Deletes a step folder this module wrote: renamed first, so a kill mid-way leaves no
+    half-deleted folder under a step name."""
+    gone = folder.with_name(f".{folder.name}.deleting")
+    os.rename(folder, gone)
+    shutil.rmtree(gone)
+
+
+def verify(folder: str | Path) -> None:
+    """Raises CheckpointError unless every file the manifest lists has its size and sha256."""
+    folder = Path(folder)
+    if not (folder / MANIFEST).exists():
+        raise CheckpointError(
+            f"{folder}: no {MANIFEST} (written by a posebert-jax without checkpoint checksums, "
+            f"or not a posebert-jax checkpoint): it cannot be verified, so it is not restored; "
+            f"train again in a new work dir")
+    try:
+        manifest = read_json(folder / MANIFEST)
+        if manifest.get("format") != FORMAT:
+            raise ValueError(f"format {manifest.get('format')!r}, expected {FORMAT!r}")
+        files = manifest["files"]
+    except (ValueError, KeyError, AttributeError, TypeError) as e:
+        raise CheckpointError(f"{folder / MANIFEST}: damaged manifest ({e})") from e
+    for rel, want in sorted(files.items()):
+        p = folder / rel
+        if not p.is_file():
+            raise CheckpointError(f"{folder}: damaged: {rel} is missing")
+        if p.stat().st_size != want["size"]:
+            raise CheckpointError(f"{folder}: damaged: {rel} has {p.stat().st_size} bytes, "
+                                  f"{want['size']} were written")
+        if _sha256(p) != want["sha256"]:
+            raise CheckpointError(f"{folder}: damaged: {rel} does not match its checksum")
+
+
+class RunCheckpointer:
+    """Writes and reads the step folders of one work dir (see the module docstring).
+
+    `state` is a pytree of arrays (params, optimizer state, step); `run` and `config` are
+    JSON-serialisable dicts. A `read_only` one (evaluate on a running work dir) never writes,
+    moves or deletes anything.
     """
 
     def __init__(self, workdir: str | Path, *, keep: int = 3, keep_best: bool = True,
                  read_only: bool = False):
         self.workdir = Path(workdir).absolute()
-        # A reader (evaluate on a running work dir) must not clean up a save in flight.
-        opts = (dict(create=False, read_only=True, enable_async_checkpointing=False,
-                     cleanup_tmp_directories=False) if read_only else
-                dict(create=True, enable_async_checkpointing=False, cleanup_tmp_directories=True))
-        self._last = ocp.CheckpointManager(
-            self.workdir / "checkpoints", options=ocp.CheckpointManagerOptions(max_to_keep=keep, **opts))
-        self._best = None
-        if keep_best:
-            self._best = ocp.CheckpointManager(
-                self.workdir / "best",
-                options=ocp.CheckpointManagerOptions(
-                    max_to_keep=1, best_fn=lambda m: float(m["val_loss"]), best_mode="min", **opts))
-        self.best_val_loss = self._read_best_val_loss()
+        self.keep, self.keep_best, self.read_only = keep, keep_best, read_only
+        if not read_only:  # leftovers of a killed save or prune (ours: hidden, our suffixes)
+            for kind in ("checkpoints", "best"):
+                d = self.workdir / kind
+                for p in (d.glob(".*.partial") if d.is_dir() else ()):
+                    log.info("removing %s, an unfinished save of an interrupted run", p)
+                    shutil.rmtree(p)
+                for p in (d.glob(".*.deleting") if d.is_dir() else ()):
+                    shutil.rmtree(p)
 
-    # ------------------------------------------------------------------ saving
-    @staticmethod
-    def _args(state, data_state, config, metrics):
-        return ocp.args.Composite(
-            state=ocp.args.StandardSave(state),
-            data=ocp.args.JsonSave(data_state if data_state is not None else {}),
-            config=ocp.args.JsonSave(config),
-            metrics=ocp.args.JsonSave(metrics or {}),
-        )
+    def _dir(self, best: bool) -> Path:
+        return self.workdir / ("best" if best else "checkpoints")
 
-    def save(self, step: int, state, *, data_state: dict | None, config: dict,
-             metrics: dict | None = None, force: bool = False) -> None:
-        if step in self._last.all_steps():
-            return
-        if not self._last.save(step, args=self._args(state, data_state, config, metrics), force=force):
-            raise CheckpointError(f"{self._last.directory}: Orbax refused to save step {step} "
-                                  f"(latest saved: {self._last.latest_step()})")
-        self._last.wait_until_finished()
+    def steps(self, *, best: bool = False) -> list[int]:
+        """Steps of the complete (renamed into place) folders, ascending; not yet verified."""
+        d = self._dir(best)
+        return sorted(int(p.name) for p in d.iterdir() if p.is_dir() and p.name.isdigit()) \
+            if d.is_dir() else []
 
-    def save_if_best(self, step: int, state, *, val_loss: float, data_state, config) -> bool:
-        """Saves into best/ when `val_loss` beats every earlier one. Returns whether it did."""
-        if self._best is None or not np.isfinite(val_loss):
-            return False
-        if self.best_val_loss is not None and val_loss >= self.best_val_loss:
-            return False
-        metrics = {"val_loss": float(val_loss), "step": int(step)}
-        self._best.save(step, args=self._args(state, data_state, config, metrics),
-                        metrics=metrics, force=True)
-        self._best.wait_until_finished()
-        self.best_val_loss = float(val_loss)
-        return True
-
-    # --------------------------------------------------------------- restoring
     def latest_step(self) -> int | None:
-        return self._last.latest_step()
+        s = self.steps()
+        return s[-1] if s else None
 
     def best_step(self) -> int | None:
-        return None if self._best is None else self._best.latest_step()
+        s = self.steps(best=True) if self.keep_best else []
+        return s[-1] if s else None
 
-    def _read_best_val_loss(self):
-        step = self.best_step()
-        if step is None:
-            return None
+    def folder(self, step: int, *, best: bool = False) -> Path:
+        return self._dir(best) / str(step)
+
+    # ------------------------------------------------------------------ saving
+    def save(self, step: int, state, *, run: dict, config: dict, best: bool = False) -> Path:
+        """Writes checkpoints/<step> (or best/<step>), replacing a folder of that step."""
+        assert not self.read_only
+        final = self.folder(step, best=best)
+        partial = final.with_name(f".{step}.partial")
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if partial.exists():
+            shutil.rmtree(partial)
+        partial.mkdir()
         try:
-            m = self._best.restore(step, args=ocp.args.Composite(metrics=ocp.args.JsonRestore()))
-            return float(m["metrics"]["val_loss"])
-        except Exception as e:  # never let a new best silently replace (delete) a damaged one
-            raise CheckpointError(f"{self.workdir / 'best' / str(step)}: cannot read the best "
-                                  f"checkpoint's metrics ({type(e).__name__}: {e}); move it away "
-                                  f"to continue") from e
+            _write_state(partial / "state", state)
+        except OSError:
+            raise
+        except Exception as e:  # Orbax / tensorstore wrap I/O errors in their own types
+            raise CheckpointError(f"{partial}: could not write the checkpoint "
+                                  f"({type(e).__name__}: {str(e)[:300]})") from e
+        write_json(partial / "run.json", run)
+        write_json(partial / "config.json", config)
+        _write_manifest(partial, step)
+        if final.exists():  # e.g. a best/ an interrupted run wrote for the same step
+            _remove(final)
+        _commit(partial, final)
+        return final
 
+    def prune(self, *, best_step: int | None) -> None:
+        """Keeps the newest `keep` checkpoints and, in best/, only `best_step` (the best the
+        newest checkpoint names). Call after a checkpoint has been committed."""
+        for s in self.steps()[:-self.keep]:
+            _remove(self.folder(s))
+        for s in self.steps(best=True) if self.keep_best else ():
+            if s != best_step:
+                _remove(self.folder(s, best=True))
+
+    def set_aside(self, folder: Path) -> Path:
+        """Renames a damaged step folder to <step>.damaged[.n] (kept for inspection)."""
+        assert not self.read_only
+        n, dest = 0, folder.with_name(f"{folder.name}.damaged")
+        while dest.exists():
+            n += 1
+            dest = folder.with_name(f"{folder.name}.damaged.{n}")
+        os.rename(folder, dest)
+        return dest
+
+    # --------------------------------------------------------------- restoring
     def restore(self, state_like, *, step: int | None = None, best: bool = False,
-                config: dict | None = None) -> tuple[int, Any, dict, dict]:
-        """Restores (step, state, data_state, saved_config) shaped like `state_like`.
+                config: dict | None = None) -> Restored:
+        """Verifies, then restores one step folder (default: the newest) shaped like `state_like`.
 
         `config`, when given, is compared with the saved one on every key except those in
         `RESUMABLE_CHANGES` (run length and time limit, logging / eval / save intervals, early-stop
@@ -117,45 +219,62 @@ class RunCheckpointer:
         without `optim.decay_steps`, train.steps must not change either. A mismatch is a
         CheckpointError listing the differences.
         """
-        mngr = self._best if best else self._last
-        if mngr is None:
-            raise CheckpointError(f"{self.workdir}: no best/ checkpoints are kept by this run")
-        step = mngr.latest_step() if step is None else step
-        folder = Path(mngr.directory) / str(step)
+        steps = self.steps(best=best)
         if step is None:
-            raise CheckpointError(f"{mngr.directory}: no checkpoint to restore")
+            if not steps:
+                raise CheckpointError(f"{self._dir(best)}: no checkpoint to restore")
+            step = steps[-1]
+        folder = self.folder(step, best=best)
+        verify(folder)
         try:
-            meta = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
-            saved_config = meta["config"]
-        except Exception as e:
-            raise CheckpointError(f"{folder}: cannot read the saved config ({type(e).__name__}: {e})") from e
+            saved_config = read_json(folder / "config.json")
+            run = read_json(folder / "run.json")
+        except ValueError as e:
+            raise CheckpointError(str(e)) from e
         if config is not None:
             _check_compatible(folder, saved_config, config)
         try:
-            out = mngr.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(_abstract(state_like)),
-                data=ocp.args.JsonRestore()))
+            state = ocp.Checkpointer(ocp.StandardCheckpointHandler()).restore(
+                folder / "state",
+                args=ocp.args.StandardRestore(_abstract(state_like)))
         except Exception as e:
-            raise CheckpointError(
-                f"{folder}: checkpoint is corrupted or does not match this model "
-                f"({type(e).__name__}: {str(e)[:500]})") from e
-        restored = out["state"]
-        bad = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_leaves_with_path(restored)
+            raise CheckpointError(f"{folder}: checkpoint does not match this model "
+                                  f"({type(e).__name__}: {str(e)[:500]})") from e
+        bad = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_leaves_with_path(state)
                if np.issubdtype(np.asarray(x).dtype, np.floating) and not np.all(np.isfinite(x))]
         if bad:
             raise CheckpointError(f"{folder}: checkpoint holds non-finite values in {bad[:5]}")
-        return int(step), restored, dict(out["data"] or {}), saved_config
+        return Restored(int(step), state, run, saved_config, folder)
 
-    def close(self):
-        self._last.close()
-        if self._best is not None:
-            self._best.close()
+    def restore_newest(self, state_like, *, config: dict | None = None,
+                       best: bool = False) -> tuple[Restored, list[tuple[Path, str]]]:
+        """The newest checkpoint that verifies, and the (folder, reason) of the damaged newer
+        ones, each logged as a warning. No intact one: a CheckpointError naming them all.
+        An incompatible config is an error, not a reason to fall back."""
+        damaged: list[tuple[Path, str]] = []
+        for step in reversed(self.steps(best=best)):
+            folder = self.folder(step, best=best)
+            try:
+                verify(folder)
+            except CheckpointError as e:
+                log.warning("%s", e)
+                damaged.append((folder, str(e)))
+                continue
+            restored = self.restore(state_like, step=step, best=best, config=config)
+            if damaged:
+                log.warning("falling back to the newest intact checkpoint, %s", folder)
+            return restored, damaged
+        if not damaged:
+            raise CheckpointError(f"{self._dir(best)}: no checkpoint to restore")
+        raise CheckpointError("no intact checkpoint to restore: " + "; ".join(r for _, r in damaged)
+                              + " (move the damaged folders away to start over)")
 
 
 # Keys that may change between a run and its resumption: they do not change what the saved
 # state means (how long to train, how often to log/evaluate/save, how many readers).
 RESUMABLE_CHANGES = ("name", "train.steps", "train.time_limit_s", "train.log_every",
                      "train.eval_every", "train.early_stop_patience", "train.num_workers",
+                     "train.devices",
                      "data.read_threads", "data.prefetch_batches", "ckpt.every", "ckpt.keep",
                      "ckpt.keep_best", "ckpt.resume")
 

@@ -3,7 +3,6 @@
     posebert-jax demo [--out DIR]                        prepare LAFAN1, train, evaluate, report
     posebert-jax train --config PRESET|FILE --workdir DIR [--set key=value ...]
     posebert-jax evaluate --workdir DIR [--task all|denoise|fill|drop|future|inbetween|mpvpe]  report
-    posebert-jax refine --model RUN_DIR|WEIGHTS --input IN --out OUT   denoise / fill a file
     posebert-jax data --config PRESET|FILE             a few batches' shapes + windows/s
     posebert-jax info --config PRESET|FILE [--set key=value ...]
     posebert-jax sweep experiments/STUDY.py [--jobs N] [--print-commands]   ablations, grids, search
@@ -116,11 +115,6 @@ def cmd_data(args) -> int:
 def cmd_sweep(args) -> int:
     from posebert_jax.sweep import main as sweep_main
     return sweep_main(args)
-
-
-def cmd_refine(args) -> int:
-    from posebert_jax.refine import run_cli
-    return run_cli(args)
 
 
 def cmd_demo(args) -> int:
@@ -274,13 +268,6 @@ def build_parser() -> argparse.ArgumentParser:
     add_evaluate_arguments(p)
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("refine", help="refine a motion file (.npz / .bvh) with a trained model",
-                       description="Denoise and fill a per-frame estimator's output: every frame "
-                                   "filled, same keys / hierarchy out; prints the per-frame cost.")
-    from posebert_jax.refine import add_refine_arguments
-    add_refine_arguments(p)
-    p.set_defaults(func=cmd_refine)
-
     p = sub.add_parser("data", help="print a few training batches' shapes and the pipeline's windows/s")
     _add_config_args(p)
     p.add_argument("--show", type=int, default=3, help="batches to describe (default: %(default)s)")
@@ -324,8 +311,9 @@ def main(argv: list[str] | None = None) -> int:
     from posebert_jax.sources.fetch import FetchError
     from posebert_jax.store import StoreError
     from posebert_jax.sweep import StudyError
+    from posebert_jax.workdir import WorkdirBusy
     known = (StudyError, ConfigError, CheckpointError, StoreError, FetchError, MocapFormatError,
-             BodyModelFormatError, FileNotFoundError)
+             BodyModelFormatError, FileNotFoundError, WorkdirBusy, FloatingPointError)
     try:
         return int(args.func(args) or 0)
     except known as e:
@@ -333,6 +321,25 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"posebert-jax {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # disk full, permissions, ...: the file and the reason, one line
+        if args.verbose:
+            raise
+        import errno
+        what = f"{e.filename}: {e.strerror}" if e.filename else (e.strerror or str(e))
+        hint = ("; free some space and run the same command again (a run resumes from its last "
+                "checkpoint)" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "")
+        print(f"posebert-jax {args.command}: error: {what}{hint}", file=sys.stderr)
+        return 2
+    except MemoryError as e:
+        if args.verbose:
+            raise
+        print(f"posebert-jax {args.command}: error: out of memory ({e or 'MemoryError'}) in "
+              f"`posebert-jax {' '.join(argv if argv is not None else sys.argv[1:])}`: the input "
+              f"or the config asks for more than this machine has", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"posebert-jax {args.command}: interrupted", file=sys.stderr)
+        return 130
     except ValueError as e:  # likely bad input too, but keep the traceback one flag away
         if args.verbose:
             raise

@@ -15,6 +15,8 @@ import ast
 import dataclasses
 import importlib.util
 import json
+import math
+import traceback
 import types
 import typing
 from pathlib import Path
@@ -109,6 +111,26 @@ class Config:
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
     ckpt: CkptConfig = dataclasses.field(default_factory=CkptConfig)
     name: str = "custom"
+
+    def __post_init__(self):
+        _check_finite(self, "")
+        m = self.model
+        if getattr(m, "pos_encoding", None) == "learned" and self.data.window > m.max_len:
+            raise ValueError(f"data.window={self.data.window} is longer than model.max_len="
+                             f"{m.max_len}, the rows of the learned positional encoding")
+
+
+def _check_finite(node, where: str) -> None:
+    """Every float of every section (tuples included) must be finite: an inf or NaN learning
+    rate, weight or probability would train on garbage without a word."""
+    if dataclasses.is_dataclass(node):
+        for f in dataclasses.fields(node):
+            _check_finite(getattr(node, f.name), f"{where}.{f.name}" if where else f.name)
+    elif isinstance(node, (tuple, list)):
+        for i, v in enumerate(node):
+            _check_finite(v, f"{where}[{i}]")
+    elif isinstance(node, float) and not math.isfinite(node):
+        raise ValueError(f"{where} must be a finite number, got {node!r}")
 
 
 # The registry is the configs/ package (one file per preset); this is its list at import time.
@@ -227,7 +249,7 @@ def set_value(cfg, dotted: str, value: Any, where: str = "config"):
     try:
         return dataclasses.replace(cfg, **{head: new})
     except (TypeError, ValueError) as e:
-        raise ConfigError(f"{where}.{head}={value!r}: {e}") from e
+        raise ConfigError(f"{where}.{dotted}={value!r}: {e}") from e
 
 
 def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Config:
@@ -259,17 +281,33 @@ def load_config(spec: str) -> Config:
             raise ConfigError(f"{path}: not valid JSON ({e})") from e
         return from_dict(Config, d, where=str(path))
     if path.suffix == ".py":
-        spec_ = importlib.util.spec_from_file_location(f"_posebert_cfg_{path.stem}", path)
-        mod = importlib.util.module_from_spec(spec_)
-        spec_.loader.exec_module(mod)
-        if not hasattr(mod, "get_config"):
-            raise ConfigError(f"{path}: defines no get_config()")
-        cfg = mod.get_config()
+        try:
+            spec_ = importlib.util.spec_from_file_location(f"_posebert_cfg_{path.stem}", path)
+            mod = importlib.util.module_from_spec(spec_)
+            spec_.loader.exec_module(mod)
+            if not hasattr(mod, "get_config"):
+                raise ConfigError(f"{path}: defines no get_config()")
+            cfg = mod.get_config()
+        except ConfigError:
+            raise
+        except Exception as e:  # the user's code: report where it failed, not a traceback
+            raise ConfigError(f"{path}{_where_in(path, e)}: {type(e).__name__}: {e}") from e
         if not isinstance(cfg, Config):
             raise ConfigError(f"{path}: get_config() returned {type(cfg).__name__}, not Config")
         return cfg
     raise ConfigError(f"{path}: a config file must be .py (with get_config()) or .json")
 
 
+def _where_in(path: Path, e: BaseException) -> str:
+    """':LINE' of the deepest frame of `e` in file `path` ('' when none)."""
+    if isinstance(e, SyntaxError) and e.lineno:
+        return f":{e.lineno}"
+    lines = [fr.lineno for fr in traceback.extract_tb(e.__traceback__)
+             if Path(fr.filename).resolve() == path.resolve()]
+    return f":{lines[-1]}" if lines else ""
+
+
 def save_config(cfg: Config, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+    """Writes the resolved config as JSON, atomically (a kill leaves the old file or the new)."""
+    from posebert_jax.workdir import write_json
+    write_json(path, to_dict(cfg))

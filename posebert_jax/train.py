@@ -4,16 +4,16 @@
     from posebert_jax.train import train_and_evaluate
     result = train_and_evaluate(load_config("tiny"), "runs/tiny")
 
-The step is a pure function `(params, opt_state, batch, key) -> (params, opt_state, metrics)`
-(`Trainer.train_step`); the model's graph is split from its parameters once (`nnx.split`) and
-merged inside the jitted function, so params and optimizer state are plain pytrees that Orbax
-saves and that later export / sweep code can vmap or shard. The dropout key of step s is
+The step is a pure function `(params, opt_state, batch, step) -> (params, opt_state, metrics)`
+(`Trainer.train_step`, `step` a scalar int array); the model's graph is split from its
+parameters once (`nnx.split`) and merged inside the jitted function, so params and optimizer
+state are plain pytrees that Orbax saves and that later export / sweep code can vmap or shard.
+The dropout key of step s is
 `fold_in(key(seed), s)`, so a resumed run draws exactly the keys it would have drawn.
 """
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 import time
@@ -29,11 +29,13 @@ from flax import nnx
 from tqdm.auto import tqdm
 
 from posebert_jax import data as data_lib
-from posebert_jax.checkpoint import CheckpointError, RunCheckpointer
+from posebert_jax import parallel
+from posebert_jax.checkpoint import CheckpointError, RunCheckpointer, verify
 from posebert_jax.config import Config, save_config, to_dict
 from posebert_jax.kinematics import positions_root_at_origin
 from posebert_jax.model import PoseBERT, PoseBERTConfig, build_model
 from posebert_jax.store import MotionStore
+from posebert_jax.workdir import METRICS_NAME, MetricsLog, WorkdirLock, read_metrics, truncate_metrics
 
 log = logging.getLogger(__name__)
 
@@ -168,44 +170,8 @@ class Trainer:
 
 # ------------------------------------------------------------------------------------ loop
 def _to_device(batch: dict) -> dict:
+    """Host batch -> device arrays: the one place the loop puts data on devices."""
     return {k: jnp.asarray(v) for k, v in batch.items()}
-
-
-class MetricsLog:
-    """Appends JSON lines to workdir/metrics.jsonl (and TensorBoard when tensorboardX exists)."""
-
-    def __init__(self, workdir: Path):
-        self.path = workdir / "metrics.jsonl"
-        self._tb = None
-        try:  # optional
-            from tensorboardX import SummaryWriter
-            self._tb = SummaryWriter(str(workdir / "tb"))
-        except Exception:
-            pass
-
-    def write(self, step: int, kind: str, metrics: dict):
-        with self.path.open("a") as f:
-            f.write(json.dumps({"step": step, "kind": kind, **metrics}) + "\n")
-        if self._tb is not None:
-            for k, v in metrics.items():
-                self._tb.add_scalar(f"{kind}/{k}", v, step)
-
-    def close(self):
-        if self._tb is not None:
-            self._tb.close()
-
-
-def _truncate_metrics(workdir: Path, step: int) -> None:
-    """Drops metrics logged after `step` (a resumed run logs those steps again)."""
-    rows = read_metrics(workdir)
-    if any(r["step"] > step for r in rows):
-        (workdir / "metrics.jsonl").write_text(
-            "".join(json.dumps(r) + "\n" for r in rows if r["step"] <= step))
-
-
-def read_metrics(workdir: str | Path) -> list[dict]:
-    path = Path(workdir) / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
 
 def make_val_batches(cfg: Config, store: MotionStore, num_batches: int = 8) -> list[dict]:
@@ -223,12 +189,83 @@ def make_val_batches(cfg: Config, store: MotionStore, num_batches: int = 8) -> l
     return [_to_device(next(it)) for _ in range(num_batches)]
 
 
+@dataclasses.dataclass
+class LoopState:
+    """The loop's state besides parameters and optimizer state, saved whole in every checkpoint
+    (run.json) so that a resumed run takes every decision the uninterrupted one would."""
+    step: int = 0                      # steps trained
+    evals_since_best: int = 0          # validations since the best one (early stopping)
+    best_val_loss: float | None = None
+    best_step: int | None = None       # the step of the best validation (best/<step> when kept)
+    stopped: str | None = None         # why the run stopped before train.steps; None while it runs
+    pending: list = dataclasses.field(default_factory=list)  # step metrics not yet logged
+
+    def to_json(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        # [value, dtype] so a resumed run averages the very same numbers
+        d["pending"] = [{k: [float(v), np.asarray(v).dtype.name] for k, v in m.items()}
+                        for m in jax.device_get(self.pending)]
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> "LoopState":
+        pending = [{k: np.asarray(v, dtype=jnp.dtype(t)) for k, (v, t) in m.items()}
+                   for m in d.get("pending", [])]
+        return cls(**{**d, "pending": pending})
+
+
+def _has_run_files(workdir: Path) -> bool:
+    return any((workdir / n).exists() for n in ("checkpoints", "best", "config.json", METRICS_NAME))
+
+
+def _resume(workdir: Path, cfg: Config, cfg_dict: dict, trainer: Trainer, ckpt: RunCheckpointer,
+            data_iter) -> tuple[LoopState, TrainState]:
+    """The (loop state, train state) to continue from: the newest intact checkpoint, or a fresh
+    start when none was committed (files of an interrupted first save are replaced as the run
+    reaches them again). Damaged checkpoints are moved aside to <step>.damaged, never deleted."""
+    state = trainer.init_state()
+    if not cfg.ckpt.resume and _has_run_files(workdir):
+        raise CheckpointError(f"{workdir} already holds a run and ckpt.resume is off: choose a new "
+                              "work dir (nothing was changed)")
+    if not ckpt.steps():
+        if ckpt.steps(best=True):
+            log.info("%s: no checkpoint was committed (interrupted before the first save): "
+                     "starting from step 0", workdir)
+        return LoopState(), state
+    restored, damaged = ckpt.restore_newest(trainer.checkpoint_tree(state), config=cfg_dict)
+    for folder, _ in damaged:
+        log.warning("moved the damaged %s to %s", folder, ckpt.set_aside(folder))
+    try:
+        loop = LoopState.from_json(restored.run["loop"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{restored.folder}/run.json: not a loop state ({e})") from e
+    if cfg.ckpt.keep_best and loop.best_step is not None:
+        try:
+            verify(ckpt.folder(loop.best_step, best=True))
+        except CheckpointError as e:
+            raise CheckpointError(
+                f"{e} (the best checkpoint {restored.folder} refers to): set ckpt.keep_best=False "
+                f"to continue without it, or train in a new work dir") from e
+    # Finish the retention an interrupted save may not have reached (never a newer folder).
+    ckpt.prune(best_step=loop.best_step if cfg.ckpt.keep_best else None)
+    if restored.run.get("iterator"):
+        data_iter.set_state(restored.run["iterator"])
+    tree = restored.state
+    log.info("resumed %s at step %d", workdir, loop.step)
+    return loop, TrainState(tree["params"], tree["opt_state"], loop.step)
+
+
 def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore | None = None,
                        progress: bool = True) -> dict:
-    """Trains `cfg` in `workdir` (resuming from its latest checkpoint when there is one).
+    """Trains `cfg` in `workdir`, resuming from its newest intact checkpoint when there is one.
 
-    Returns {"trainer", "params" (best by validation when kept, else last), "last_params",
-    "model_config", "steps", "best_step", "best_val_loss", "history", "seconds", "ms_per_step"}.
+    Everything that can reject the config (store, model, data pipeline) runs before the work dir
+    is created; the work dir is locked for the run (a second `train` on it is refused).
+
+    Returns {"trainer", "params" (best/ by validation when kept, else the last), "last_params",
+    "model_config", "config" (resolved), "steps" (steps trained), "best_step", "best_val_loss"
+    (None without validation), "stopped" (why it stopped early, or None), "history"
+    (metrics.jsonl rows), "seconds" (this call's training time), "ms_per_step"}.
     """
     workdir = Path(workdir)
     if store is None:
@@ -237,66 +274,57 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
                 f"data store {cfg.data.store!r} does not exist: prepare one first (e.g. "
                 f"`posebert-jax prepare lafan`) or point --set data.store=PATH at one")
         store = MotionStore.open(cfg.data.store)
-    workdir.mkdir(parents=True, exist_ok=True)
     model_cfg = resolve_model_config(cfg, store)
     cfg = dataclasses.replace(cfg, model=model_cfg)
-    cfg_dict = to_dict(cfg)
     trainer = Trainer(cfg, model_cfg, store.skeleton)
-    ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best)
-
+    dp = parallel.setup(cfg.train.devices, cfg.train.batch_size)  # batch split over the devices
     ds = data_lib.make_train_dataset(
-        store, cfg.data.train_split, window=cfg.data.window, batch_size=cfg.train.batch_size,
+        store, cfg.data.train_split, window=cfg.data.window, **dp.stream_kwargs(),
         seed=cfg.train.seed, data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=cfg.augment,
         num_workers=cfg.train.num_workers)
-    data_iter = iter(ds)
-    state = trainer.init_state()
+    val_batches = [dp.put_batch(b, same_on_every_process=True)
+                   for b in (make_val_batches(cfg, store) if cfg.train.eval_every else [])]
+    workdir.mkdir(parents=True, exist_ok=True)
+    with WorkdirLock(workdir):
+        return _train_locked(cfg, workdir, trainer, iter(ds), val_batches, progress, dp)
 
-    run_state = {"evals_since_best": 0, "stopped": None}
-    if ckpt.latest_step() is not None or ckpt.best_step() is not None:
-        if not cfg.ckpt.resume:
-            raise CheckpointError(f"{workdir} already holds checkpoints and ckpt.resume is off: "
-                                  "choose a new work dir (nothing was changed)")
-        if ckpt.latest_step() is None:
-            raise CheckpointError(f"{workdir}/best exists without checkpoints/: not a run to resume")
-        step, tree, data_state, _ = ckpt.restore(trainer.checkpoint_tree(state), config=cfg_dict)
-        state = TrainState(tree["params"], tree["opt_state"], step)
-        if data_state.get("iterator"):
-            data_iter.set_state(data_state["iterator"])
-        run_state.update({k: data_state[k] for k in run_state if k in data_state})
-        _truncate_metrics(workdir, step)
-        log.info("resumed %s at step %d", workdir, step)
-    save_config(cfg, workdir / "config.json")
 
-    val_batches = make_val_batches(cfg, store) if cfg.train.eval_every else []
-    mlog = MetricsLog(workdir)
-    total = cfg.train.steps
-    bar = tqdm(total=total, initial=state.step, disable=not progress, desc="train",
-               dynamic_ncols=True, leave=True)
-    pending: list[dict] = []
-    evals_since_best = run_state["evals_since_best"]
-    t0, t_last, s_last = time.perf_counter(), time.perf_counter(), state.step
-    start_step = state.step
-    stopped = run_state["stopped"]
-    if stopped:
+def _train_locked(cfg: Config, workdir: Path, trainer: Trainer, data_iter, val_batches,
+                  progress: bool, dp: parallel.DataParallel) -> dict:
+    cfg_dict = to_dict(cfg)
+    ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best)
+    loop, state = _resume(workdir, cfg, cfg_dict, trainer, ckpt, data_iter)
+    if parallel.is_primary():  # the one process that writes the run's files
+        truncate_metrics(workdir, loop.step)  # rows past the checkpoint are logged again
+        save_config(cfg, workdir / "config.json")
+    if loop.stopped:
         log.info("%s: the run already stopped at step %d (%s); use a new work dir to train on",
-                 workdir, state.step, stopped)
+                 workdir, loop.step, loop.stopped)
+    params, opt_state = dp.replicate((state.params, state.opt_state))  # on every device
 
-    def saved_data_state():
-        return {"iterator": data_iter.get_state(), "evals_since_best": evals_since_best,
-                "stopped": stopped}
+    def save(best: bool = False):
+        tree = trainer.checkpoint_tree(TrainState(params, opt_state, loop.step))
+        ckpt.save(loop.step, tree, run={"loop": loop.to_json(), "iterator": data_iter.get_state()},
+                  config=cfg_dict, best=best)
 
-    params, opt_state = state.params, state.opt_state
+    t, patience = cfg.train, cfg.train.early_stop_patience
+    mlog = MetricsLog(workdir)
+    if loop.step < t.steps and not loop.stopped:
+        mlog.write(loop.step, "run", dp.describe())  # devices and mesh of this (re)start
+    bar = tqdm(total=t.steps, initial=loop.step, disable=not progress, desc="train",
+               dynamic_ncols=True, leave=True)
+    t0 = t_last = time.perf_counter()
+    start_step = s_last = loop.step
     try:
-        step = state.step
-        while step < total and not run_state["stopped"]:
-            batch = _to_device(next(data_iter))
-            params, opt_state, m = trainer.train_step(params, opt_state, batch, jnp.asarray(step))
-            pending.append(m)
-            step += 1
-            last = step == total
-            if step % cfg.train.log_every == 0 or last:
-                host = jax.device_get(pending)  # the only host sync of the loop
-                pending = []
+        while loop.step < t.steps and not loop.stopped:
+            batch = dp.put_batch(next(data_iter))  # this process's rows, sharded over devices
+            params, opt_state, m = trainer.train_step(params, opt_state, batch, jnp.asarray(loop.step))
+            loop.pending.append(m)
+            loop.step += 1
+            step, last = loop.step, loop.step == t.steps
+            if step % t.log_every == 0 or last:
+                host = jax.device_get(loop.pending)  # the only host sync of the loop
+                loop.pending = []
                 avg = {k: float(np.mean([h[k] for h in host])) for k in host[0]}
                 now = time.perf_counter()
                 avg["steps_per_s"] = (step - s_last) / max(now - t_last, 1e-9)
@@ -306,44 +334,43 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
                                              "lower optim.lr or set optim.clip_norm")
                 mlog.write(step, "train", avg)
                 bar.set_postfix(loss=f"{avg['loss']:.4g}", it_s=f"{avg['steps_per_s']:.1f}")
-                if cfg.train.time_limit_s and now - t0 > cfg.train.time_limit_s:
-                    stopped = f"time limit {cfg.train.time_limit_s:.0f}s"
+                if t.time_limit_s and now - t0 > t.time_limit_s:
+                    loop.stopped = f"time limit {t.time_limit_s:.0f}s"
             bar.update(1)
-            state = TrainState(params, opt_state, step)
-            if val_batches and (step % cfg.train.eval_every == 0 or last or stopped):
+            if val_batches and (step % t.eval_every == 0 or last or loop.stopped):
                 vm = trainer.evaluate(params, val_batches)
                 mlog.write(step, "val", vm)
-                evals_since_best += 1
-                if ckpt.save_if_best(step, trainer.checkpoint_tree(state), val_loss=vm["loss"],
-                                     data_state=saved_data_state(), config=cfg_dict):
-                    evals_since_best = 0
-                bar.write(f"step {step}: val loss {vm['loss']:.4g} (best {ckpt.best_val_loss:.4g})")
-                if cfg.train.early_stop_patience and evals_since_best >= cfg.train.early_stop_patience:
-                    stopped = f"no validation improvement in {evals_since_best} evaluations"
-            if step % cfg.ckpt.every == 0 or last or stopped:
-                ckpt.save(step, trainer.checkpoint_tree(state), data_state=saved_data_state(),
-                          config=cfg_dict)
-            if stopped:
-                log.info("stopping at step %d: %s", step, stopped)
-                break
+                loop.evals_since_best += 1
+                if math.isfinite(vm["loss"]) and (loop.best_val_loss is None
+                                                  or vm["loss"] < loop.best_val_loss):
+                    loop.best_val_loss, loop.best_step, loop.evals_since_best = vm["loss"], step, 0
+                    if cfg.ckpt.keep_best:
+                        save(best=True)  # committed by the next checkpoint, which names it
+                bar.write(f"step {step}: val loss {vm['loss']:.4g} (best {loop.best_val_loss:.4g})")
+                if patience and loop.evals_since_best >= patience:
+                    loop.stopped = f"no validation improvement in {loop.evals_since_best} evaluations"
+            if step % cfg.ckpt.every == 0 or last or loop.stopped:
+                save()
+                ckpt.prune(best_step=loop.best_step if cfg.ckpt.keep_best else None)
+            if loop.stopped:
+                log.info("stopping at step %d: %s", step, loop.stopped)
     finally:
         bar.close()
         mlog.close()
     seconds = time.perf_counter() - t0
     best_params = params
-    if ckpt.best_step() is not None:
-        _, tree, _, _ = ckpt.restore(trainer.checkpoint_tree(state), best=True)
-        best_params = tree["params"]
-    result = dict(trainer=trainer, params=best_params, last_params=params, model_config=model_cfg,
-                  config=cfg, steps=state.step, best_step=ckpt.best_step(),
-                  best_val_loss=ckpt.best_val_loss, history=read_metrics(workdir), seconds=seconds,
-                  ms_per_step=1000 * seconds / max(state.step - start_step, 1), stopped=stopped)
-    ckpt.close()
-    return result
+    if cfg.ckpt.keep_best and loop.best_step is not None:
+        like = trainer.checkpoint_tree(TrainState(params, opt_state, loop.step))
+        best_params = ckpt.restore(like, step=loop.best_step, best=True).state["params"]
+    return dict(trainer=trainer, params=best_params, last_params=params, model_config=cfg.model,
+                config=cfg, steps=loop.step, best_step=loop.best_step,
+                best_val_loss=loop.best_val_loss, history=read_metrics(workdir), seconds=seconds,
+                ms_per_step=1000 * seconds / max(loop.step - start_step, 1), stopped=loop.stopped)
 
 
 def load_trained(workdir: str | Path, *, best: bool = True) -> tuple[Trainer, Any, Config]:
-    """(trainer, params, config) of a finished or running work dir (best/ by default)."""
+    """(trainer, params, config) of a finished or running work dir: the newest intact best/
+    checkpoint by default (else the newest intact one), verified before it is read."""
     from posebert_jax.config import load_config
     workdir = Path(workdir)
     if not (workdir / "config.json").exists():
@@ -351,12 +378,10 @@ def load_trained(workdir: str | Path, *, best: bool = True) -> tuple[Trainer, An
     cfg = load_config(str(workdir / "config.json"))
     skeleton = MotionStore.open(cfg.data.store).skeleton if cfg.train.position_weight else None
     trainer = Trainer(cfg, cfg.model, skeleton)
-    ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best,
-                           read_only=True)
-    use_best = best and ckpt.best_step() is not None
-    if not use_best and ckpt.latest_step() is None:
+    ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, read_only=True)
+    use_best = best and bool(ckpt.steps(best=True))
+    if not use_best and not ckpt.steps():
         raise CheckpointError(f"{workdir}: no checkpoint saved yet")
     like = trainer.checkpoint_tree(trainer.init_state())
-    _, tree, _, _ = ckpt.restore(like, best=use_best, config=to_dict(cfg))
-    ckpt.close()
-    return trainer, tree["params"], cfg
+    restored, _ = ckpt.restore_newest(like, best=use_best, config=to_dict(cfg))
+    return trainer, restored.state["params"], cfg

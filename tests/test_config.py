@@ -57,3 +57,42 @@ def test_python_config_file(tmp_path):
         "def get_config():\n    return apply_overrides(load_config('tiny'), ['train.steps=3'])\n")
     assert load_config(str(tmp_path / "exp.py")).train.steps == 3
     assert from_dict(Config, to_dict(load_config("tiny"))) == load_config("tiny")
+
+
+def test_the_preset_registry_is_the_configs_package():
+    from pathlib import Path
+
+    import posebert_jax.configs as configs
+    files = sorted(p.stem for p in Path(configs.__file__).parent.glob("*.py") if not p.stem.startswith("_"))
+    assert list(configs.names()) == files and set(PRESETS) == set(files)
+    assert configs.model_preset("tiny") == load_config("tiny").model
+    assert configs.model_preset("tiny", depth=1).depth == 1
+    with pytest.raises(ConfigError, match="known presets: .*lafan.*tiny"):
+        configs.model_preset("nope")
+
+
+def test_every_float_must_be_finite_whatever_builds_the_config():
+    import dataclasses
+    cfg = load_config("tiny")
+    for bad in (float("nan"), float("inf")):  # what a Python config can build directly
+        with pytest.raises(ValueError, match=r"optim\.lr must be a finite number"):
+            dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, lr=bad))
+    with pytest.raises(ValueError, match=r"augment\.depth_max must be a finite number"):
+        dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, depth_max=float("inf")))
+    for text in ("1e999", "-1e999"):  # what --set can spell
+        with pytest.raises(ConfigError, match="finite|>= 0"):
+            apply_overrides(cfg, [f"train.translation_weight={text}"])
+    with pytest.raises(ConfigError, match="expected a number"):
+        apply_overrides(cfg, ["optim.lr=nan"])  # a bare word is a string, not a float
+
+
+def test_python_config_errors_name_file_and_line(tmp_path):
+    (tmp_path / "bad.py").write_text("def get_config():\n    x = {}\n    return x['model']\n")
+    with pytest.raises(ConfigError, match=r"bad.py:3: KeyError"):
+        load_config(str(tmp_path / "bad.py"))
+    (tmp_path / "syn.py").write_text("def get_config()\n    return 1\n")
+    with pytest.raises(ConfigError, match=r"syn.py:1: SyntaxError"):
+        load_config(str(tmp_path / "syn.py"))
+    (tmp_path / "none.py").write_text("x = 1\n")
+    with pytest.raises(ConfigError, match="defines no get_config"):
+        load_config(str(tmp_path / "none.py"))

@@ -41,6 +41,19 @@ def test_pose_loss_matches_hand_computation():
     assert float(m["loss_pose"]) == pytest.approx(float(loss))
 
 
+def test_pose_loss_hand_numbers():
+    """1 joint, 3 frames: pred - gt = 1, 2, 3 everywhere (squared sums 9, 36, 81); frame 1 masked
+    (weight 3), frame 2 padding (weight 0): (9 + 3 * 36) / 1 = 117."""
+    gt = np.zeros((1, 3, 1, 3, 3), np.float32)
+    pred = gt + np.array([1.0, 2.0, 3.0], np.float32)[None, :, None, None, None]
+    batch = {"target_rotmats": gt, "mask": np.array([[1, 0, 1]], np.float32),
+             "valid": np.array([[1, 1, 0]], np.float32)}
+    loss, _ = pose_loss({"rotmats": pred}, batch, masked_weight=3.0)
+    assert float(loss) == pytest.approx(117.0)
+    loss, _ = pose_loss({"rotmats": pred}, batch)  # masked_weight 1: (9 + 36)
+    assert float(loss) == pytest.approx(45.0)
+
+
 def test_train_steps_reduce_loss_on_a_fixed_batch(store_path):
     cfg = tiny_cfg(store_path, "model.dropout=0.0")
     store = MotionStore.open(store_path)
@@ -83,12 +96,20 @@ def test_resume_is_exact(store_path, tmp_path, schedule):
 
 
 def test_best_checkpoint_and_outputs(store_path, tmp_path):
-    res = train_and_evaluate(tiny_cfg(store_path, "train.steps=10", "train.eval_every=5"),
-                             tmp_path / "run", progress=False)
-    assert res["best_step"] in (5, 10) and np.isfinite(res["best_val_loss"])
+    res = train_and_evaluate(tiny_cfg(store_path, "train.steps=12", "train.eval_every=2",
+                                      "optim.lr=3e-2"), tmp_path / "run", progress=False)
+    val = [r for r in res["history"] if r["kind"] == "val"]
+    assert [r["step"] for r in val] == [2, 4, 6, 8, 10, 12]
+    best = min(val, key=lambda r: r["loss"])  # the lowest validation loss logged
+    assert res["best_step"] == best["step"] and res["best_val_loss"] == best["loss"]
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert saved["model"]["num_joints"] == 4 and saved["train"]["steps"] == 10
-    assert (tmp_path / "run" / "best" / str(res["best_step"])).is_dir()
+    assert saved["model"]["num_joints"] == 4 and saved["train"]["steps"] == 12
+    assert sorted(p.name for p in (tmp_path / "run" / "best").iterdir()) == [str(best["step"])]
+    # "params" are best/'s: they score the best validation loss again; "last_params" the last's.
+    from posebert_jax.train import make_val_batches
+    vb = make_val_batches(res["config"], MotionStore.open(store_path))
+    assert res["trainer"].evaluate(res["params"], vb)["loss"] == pytest.approx(best["loss"], rel=1e-6)
+    assert res["trainer"].evaluate(res["last_params"], vb)["loss"] == pytest.approx(val[-1]["loss"], rel=1e-6)
 
 
 def test_corrupted_checkpoint_is_a_clear_error_and_is_kept(store_path, tmp_path):
