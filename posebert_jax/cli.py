@@ -3,6 +3,7 @@
     posebert-jax demo [--out DIR]                        prepare LAFAN1, train, evaluate, report
     posebert-jax train --config PRESET|FILE --workdir DIR [--set key=value ...]
     posebert-jax evaluate --workdir DIR [--task all|denoise|fill|drop|future|inbetween|mpvpe]  report
+    posebert-jax refine --model RUN_DIR|WEIGHTS --input IN --out OUT   denoise / fill a file
     posebert-jax data --config PRESET|FILE             a few batches' shapes + windows/s
     posebert-jax info --config PRESET|FILE [--set key=value ...]
     posebert-jax sweep experiments/STUDY.py [--jobs N] [--print-commands]   ablations, grids, search
@@ -115,6 +116,11 @@ def cmd_data(args) -> int:
 def cmd_sweep(args) -> int:
     from posebert_jax.sweep import main as sweep_main
     return sweep_main(args)
+
+
+def cmd_refine(args) -> int:
+    from posebert_jax.refine import run_cli
+    return run_cli(args)
 
 
 def cmd_demo(args) -> int:
@@ -267,6 +273,13 @@ def build_parser() -> argparse.ArgumentParser:
     from posebert_jax.tasks import add_evaluate_arguments
     add_evaluate_arguments(p)
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("refine", help="refine a motion file (.npz / .bvh) with a trained model",
+                       description="Denoise and fill a per-frame estimator's output: every frame "
+                                   "filled, same keys / hierarchy out; prints the per-frame cost.")
+    from posebert_jax.refine import add_refine_arguments
+    add_refine_arguments(p)
+    p.set_defaults(func=cmd_refine)
 
     p = sub.add_parser("data", help="print a few training batches' shapes and the pipeline's windows/s")
     _add_config_args(p)
