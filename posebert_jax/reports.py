@@ -235,7 +235,14 @@ def plot_future(noisy, clean, path) -> None:
             ax.plot(hs, ys, ls, color=c, marker="o", lw=2.2 if m == "posebert" else 1.4, label=label)
         ax.set_xlabel("horizon (frames, 30 fps)")
         ax.set_yscale("log")  # constant velocity blows up: a log axis keeps the others apart
-        ax.set_title(what)
+        from matplotlib.ticker import FuncFormatter
+        plain = FuncFormatter(lambda v, _: f"{v:g}")
+        ax.yaxis.set_major_formatter(plain)
+        ax.yaxis.set_minor_formatter(plain)
+        ax.tick_params(axis="y", which="minor", labelsize=7)
+        if all(r.get("posebert") is None for r in rows):
+            what += "\n(PoseBERT: not measurable, window too short)"
+        ax.set_title(what, fontsize=10)
         ax.set_xticks(hs)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
