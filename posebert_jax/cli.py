@@ -8,6 +8,8 @@
     posebert-jax info --config PRESET|FILE [--set key=value ...]
     posebert-jax sweep experiments/STUDY.py [--jobs N] [--print-commands]   ablations, grids, search
     posebert-jax prepare {lafan,bvh,asf,amass,...} ...   build a window store from MoCap
+    posebert-jax export RUN_DIR --out weights.npz [--format safetensors|onnx|official-pt]
+    posebert-jax import-official FILE.pt --out weights.npz   the official PyTorch checkpoint
 """
 from __future__ import annotations
 
@@ -121,6 +123,16 @@ def cmd_sweep(args) -> int:
 def cmd_refine(args) -> int:
     from posebert_jax.refine import run_cli
     return run_cli(args)
+
+
+def cmd_export(args) -> int:
+    from posebert_jax.export import run_export_cli
+    return run_export_cli(args)
+
+
+def cmd_import_official(args) -> int:
+    from posebert_jax.export import run_import_cli
+    return run_import_cli(args)
 
 
 def cmd_demo(args) -> int:
@@ -280,6 +292,23 @@ def build_parser() -> argparse.ArgumentParser:
     from posebert_jax.refine import add_refine_arguments
     add_refine_arguments(p)
     p.set_defaults(func=cmd_refine)
+
+    p = sub.add_parser("export", help="export a trained model: .npz / .safetensors weights, ONNX, "
+                                      "or the official PyTorch layout",
+                       description="Write a trained run's weights as float32 arrays with stable "
+                                   "names and the config as JSON (README, 'Exported weights'), "
+                                   "an ONNX inference graph, or the official demo's state dict.")
+    from posebert_jax.export import add_export_arguments, add_import_arguments
+    add_export_arguments(p)
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("import-official", help="convert an official PyTorch PoseBERT checkpoint "
+                                               "to our weights file",
+                       description="Read the official demo's model_state_dict (needs torch) and "
+                                   "write a .npz / .safetensors export that load_model and "
+                                   "numpy_forward run.")
+    add_import_arguments(p)
+    p.set_defaults(func=cmd_import_official)
 
     p = sub.add_parser("data", help="print a few training batches' shapes and the pipeline's windows/s")
     _add_config_args(p)
