@@ -6,7 +6,8 @@ Model: the `lafan` preset (the demo's model: D=128, L=4, 22 joints; weights rand
 not depend on them), PoseBERT and the bi-GRU baseline. Side by side in one process: the
 streaming push (ring-buffer write + window read + model + device_get of the pose) and a bare
 jitted model call on one (1, T, D) window, so the overhead of streaming is a ratio. Prints
-medians and 90th percentiles in ms; goal <= 2 ms at T=64.
+medians, 90th percentiles and minima in ms (on a shared, loaded machine the minimum is the
+closest to the unloaded cost); goal <= 2 ms at T=64.
 """
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ def _interleaved(fa, fb, n):
         t2 = time.perf_counter()
         ta.append(t1 - t0)
         tb.append(t2 - t1)
-    return [(1000 * np.median(t), 1000 * np.percentile(t, 90)) for t in (ta, tb)]
+    return [(1000 * np.median(t), 1000 * np.percentile(t, 90), 1000 * np.min(t)) for t in (ta, tb)]
 
 
 def main():
@@ -51,8 +52,8 @@ def main():
     frames = np.linalg.qr(rng.normal(size=(args.pushes, J, 3, 3)))[0].astype(np.float32)
     print(f"jax {jax.__version__}, {jax.devices()[0].device_kind}, lafan preset "
           f"D={base.dim} L={base.depth}")
-    print("| model | T | horizon | streaming push median / p90 (ms) | bare model call (ms) | "
-          "push / bare |")
+    print("| model | T | horizon | streaming push median / p90 / min (ms) | bare model call "
+          "median / min (ms) | push / bare (medians) |")
     print("|---|---|---|---|---|---|")
     for arch in ("posebert", "bigru"):
         cfg = dataclasses.replace(base, arch=arch)
@@ -70,11 +71,11 @@ def main():
                                      horizon=h)
                 s.push(frames[0])  # compile
                 it = iter(range(10 ** 9))
-                (med, p90), (b_med, _) = _interleaved(
+                (med, p90, lo), (b_med, _, b_lo) = _interleaved(
                     lambda: s.push(frames[next(it) % len(frames)]),
                     lambda: jax.device_get(bare(params, x, m)), args.pushes)
-                print(f"| {arch} | {T} | {h} | {med:.2f} / {p90:.2f} | {b_med:.2f} | "
-                      f"{med / b_med:.2f} |", flush=True)
+                print(f"| {arch} | {T} | {h} | {med:.2f} / {p90:.2f} / {lo:.2f} | {b_med:.2f} / "
+                      f"{b_lo:.2f} | {med / b_med:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -27,14 +27,15 @@ from posebert_jax.store import MotionStore
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--model", required=True)
+    ap.add_argument("--model", required=True, help="a work dir or an exported weights file")
+    ap.add_argument("--store", default=None, help="the clips' store (default: the run's)")
     ap.add_argument("--gap", type=int, default=40)
     ap.add_argument("--noise", type=float, default=0.05)
     ap.add_argument("--start", type=int, default=500, help="first frame of the gap")
     ap.add_argument("--out", default="/tmp/refine_real_clip")
     args = ap.parse_args()
     model = load_refine_model(args.model)
-    store = MotionStore.open(model.data_cfg.store)
+    store = MotionStore.open(args.store or model.data_cfg.store)
     i = store.split_sequences("test")[0]
     clean = np.asarray(store.sequence_rotmats(i), np.float32)
     trans = np.asarray(store.sequence_root_translation(i), np.float32)

@@ -90,14 +90,15 @@ def error_models():
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--model", required=True)
+    ap.add_argument("--model", required=True, help="a work dir or an exported weights file")
+    ap.add_argument("--store", default=None, help="the clips' store (default: the run's)")
     ap.add_argument("--split", default="test")
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--only", default=None, help="substring of the error models to run")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     model = load_refine_model(args.model)
-    store = MotionStore.open(model.data_cfg.store)
+    store = MotionStore.open(args.store or model.data_cfg.store)
     seqs = split_rotmats(store, args.split)
     skel = store.skeleton
     T = model.window

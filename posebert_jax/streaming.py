@@ -59,10 +59,8 @@ class StreamingRefiner:
     @classmethod
     def from_trainer(cls, trainer, params, *, window: int | None = None, horizon: int = 0):
         """From a `train.Trainer` (or `load_trained`'s) and its params; window = the config's."""
-        from flax import nnx
-
         def apply_fn(p, inputs, mask):
-            return nnx.merge(trainer.graphdef, p, trainer.rest)(inputs, mask)
+            return trainer.model(p)(inputs, mask)   # nnx.merge of the graph and p, traced
 
         cfg = trainer.cfg
         return cls(apply_fn, params, window=window or cfg.data.window,

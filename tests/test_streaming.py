@@ -86,3 +86,22 @@ def test_stream_compiles_once_and_rejects_bad_frames():
         stream.push(np.zeros((J + 1, 3, 3)))
     with pytest.raises(ValueError, match="horizon"):
         StreamingRefiner(apply_fn, params, window=T, input_dim=6 * J, num_joints=J, horizon=T)
+
+
+def test_from_trainer_matches_trainer_predict(tmp_path):
+    from motion_fixtures import write_tiny_store
+
+    from posebert_jax.config import apply_overrides, load_config
+    from posebert_jax.store import MotionStore
+    from posebert_jax.train import Trainer, resolve_model_config
+    store_path = write_tiny_store(tmp_path / "tiny")
+    cfg = apply_overrides(load_config("tiny"), [f"data.store={store_path!r}", "data.window=6"])
+    trainer = Trainer(cfg, resolve_model_config(cfg, MotionStore.open(store_path)))
+    params = trainer.init_state().params
+    stream = StreamingRefiner.from_trainer(trainer, params)
+    R = np.tile(_rotations(6, seed=1)[:, :1], (1, 4, 1, 1))   # tiny preset: 4 joints
+    for t in range(6):
+        cur, _ = stream.push(R[t])
+    x = R[:, :, :, :2].reshape(1, 6, 24)
+    ref = trainer.predict(params, jnp.asarray(x), jnp.ones((1, 6)))["rotmats"][0, -1]
+    np.testing.assert_allclose(cur, np.asarray(ref), atol=2e-5)
