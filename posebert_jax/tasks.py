@@ -59,12 +59,14 @@ def _mpjpe_mm(pred_rot: np.ndarray, gt_pos: np.ndarray, skeleton: Skeleton) -> f
 
 
 def drop_curve(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=None,
-               rates=DROP_RATES, noise_std: float = NOISE_STD, seed: int = 0) -> list[dict]:
+               rates=DROP_RATES, noise_std: float = NOISE_STD, seed: int = 0,
+               progress: bool = False) -> list[dict]:
     """[{"rate", "nearest", "slerp", "savgol", "median", "posebert", "gain": {...}}, ...]:
     MPJPE (mm, every frame) per method at each drop rate of a noisy input; gain = relative
     improvement over the nearest-filled input, (nearest - method) / nearest."""
+    from tqdm.auto import tqdm
     out = []
-    for r in rates:
+    for r in tqdm(rates, desc="drop curve", unit="rate", disable=not progress, leave=False):
         task = TaskSpec(f"drop{int(round(100 * r))}", noise_std=noise_std, drop_fraction=float(r),
                         drop_mode="random", seed=seed)
         res = evaluate_sequences(sequences, skeleton, task, model=model, roots=roots,
@@ -351,7 +353,7 @@ def per_frame_example(clean, root, skeleton: Skeleton, model: SequenceModel | No
 def run_tasks(model: SequenceModel | None, store, *, tasks=TASKS, split: str = "test",
               train_split: str = "train", body_model=None, observed: int = 15,
               horizons=FUTURE_HORIZONS, rates=DROP_RATES, lengths=INBETWEEN_LENGTHS,
-              forward_axis=(0.0, 1.0, 0.0), log=print) -> dict:
+              forward_axis=(0.0, 1.0, 0.0), log=print, progress: bool = False) -> dict:
     """Runs `tasks` (names from TASKS) on a store's `split` -> one report dict (JSON-ready but
     for "_plot"). mpvpe runs only with a body model file."""
     unknown = sorted(set(tasks) - set(TASKS))
@@ -380,7 +382,8 @@ def run_tasks(model: SequenceModel | None, store, *, tasks=TASKS, split: str = "
     if "fill" in tasks:
         out["fill"] = timed("fill", lambda: evaluate_sequences(seqs, sk, FILL, model=model, roots=roots))
     if "drop" in tasks:
-        out["drop_curve"] = timed("drop", lambda: drop_curve(seqs, sk, model, roots=roots, rates=rates))
+        out["drop_curve"] = timed("drop", lambda: drop_curve(seqs, sk, model, roots=roots, rates=rates,
+                                                        progress=progress))
     if "future" in tasks:
         longest = max(len(s) for s in seqs)
         hs = tuple(h for h in horizons if observed + h <= longest)
@@ -472,7 +475,7 @@ def evaluate_command(args) -> int:
     first, *more = args.splits
     res = run_tasks(model, store, tasks=tasks, split=first, train_split=args.train_split,
                     body_model=args.body_model, observed=args.observed,
-                    horizons=tuple(args.horizons))
+                    horizons=tuple(args.horizons), progress=True)
     for split in [first] + more:  # denoise / fill of every split under "<split>_<task>"
         for name, spec in (("denoise", DENOISE), ("fill", FILL)):
             if name not in tasks:
