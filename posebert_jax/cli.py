@@ -120,6 +120,11 @@ def cmd_sweep(args) -> int:
     return sweep_main(args)
 
 
+def cmd_bench(args) -> int:
+    from posebert_jax.bench import run
+    return run(args)
+
+
 def cmd_refine(args) -> int:
     from posebert_jax.refine import run_cli
     return run_cli(args)
@@ -253,9 +258,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                      "(default: <cache>/data/lafan)")
     p.add_argument("--cache-dir", default=None, help="download cache (default: "
                                                       "$POSEBERT_JAX_CACHE or ~/.cache/posebert-jax)")
-    p.add_argument("--minutes", type=float, default=6.5,
-                   help="training time limit per model in minutes, two models (default: "
-                        "%(default)s, a safety net: the preset's 5000 steps take ~5.5 min on 2 CPU cores)")
+    p.add_argument("--minutes", type=float, default=10.5,
+                   help="training minutes of both models together; the main model trains first "
+                        "with 70%% of them, the cross-clip model gets the rest (default: %(default)s,"
+                        " ~12 min in all on 2 CPU cores without AMX)")
     p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[],
                    metavar="KEY=VALUE", help="config overrides applied to the lafan preset")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -329,6 +335,13 @@ def build_parser() -> argparse.ArgumentParser:
     from posebert_jax.sweep import add_arguments as add_sweep_arguments
     add_sweep_arguments(p)
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("bench", help="time our train step against a PyTorch twin (same model), "
+                                     "side by side; --json writes the records",
+                       description="Needs the optional extra: pip install 'posebert-jax[bench]'.")
+    from posebert_jax.bench import add_arguments as add_bench_arguments
+    add_bench_arguments(p)
+    p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("prepare", help="build a window store from MoCap (LAFAN1, BVH, ASF/AMC, AMASS)")
     _add_prepare_parsers(p.add_subparsers(dest="source", metavar="SOURCE", required=True))

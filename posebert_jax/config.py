@@ -82,9 +82,13 @@ class TrainConfig:
     time_limit_s: float = 0.0       # stop after this many seconds of training (0 = no limit)
     num_workers: int = 0            # grain worker processes for the data pipeline
     devices: int = 0                # data-parallel devices (0 = all of every process); see parallel.py
+    precision: str = "fp32"         # "fp32" | "bf16" (bf16 matmuls, f32 master weights) | "auto"
+                                    # (bf16 only with bf16 hardware and a probe that finds it faster)
 
     def __post_init__(self):
         _check_positive(self, "steps", "batch_size", "log_every")
+        if self.precision not in ("fp32", "bf16", "auto"):
+            raise ValueError(f"precision must be 'fp32', 'bf16' or 'auto', got {self.precision!r}")
         _check_non_negative(self, "eval_every", "early_stop_patience", "time_limit_s",
                             "num_workers", "position_weight", "translation_weight", "masked_weight",
                             "devices")

@@ -30,6 +30,10 @@ from posebert_jax.train import train_and_evaluate
 log = logging.getLogger(__name__)
 
 CROSS_CLIP_EXCLUDE = ("test2.bvh",)
+# Training minutes of both models together: with data preparation and evaluation (~1 min) the
+# demo stays within 12 minutes on a 2-core CPU without AMX (~100 GFLOP/s fp32 matmul).
+DEMO_MINUTES = 10.5
+MAIN_SHARE = 0.7  # of DEMO_MINUTES for the main model, trained first
 
 
 def _predictor(res):
@@ -93,8 +97,13 @@ def plot_example(clean, skeleton, predict_fn, window, path: Path, *, frames=120)
 
 
 def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None,
-             minutes: float | None = 6.5, overrides=(), progress: bool = True) -> Path:
-    """Runs the whole demo and returns the path of report.md."""
+             minutes: float | None = DEMO_MINUTES, overrides=(), progress: bool = True) -> Path:
+    """Runs the whole demo and returns the path of report.md.
+
+    minutes: training time of both models together (None = the preset's steps, no limit). The
+    main model (the test-split result) trains first with MAIN_SHARE of it; the cross-clip model
+    gets what is left (at least 30 s), so a slow machine spends its minutes where they count.
+    """
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -102,13 +111,16 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
     cfg = load_config("lafan")
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, store=str(store.path)))
     cfg = apply_overrides(cfg, list(overrides))
-    if minutes is not None:
-        cfg = apply_overrides(cfg, [f"train.time_limit_s={60.0 * minutes}"])
     cross_cfg = apply_overrides(cfg, [f"data.exclude_clips={CROSS_CLIP_EXCLUDE!r}"])
+    if minutes is not None:
+        cfg = apply_overrides(cfg, [f"train.time_limit_s={60.0 * minutes * MAIN_SHARE}"])
     window = cfg.data.window
 
     print(f"[1/3] training on {store.path} (train split), work dir {out / 'run_main'}")
     main = train_and_evaluate(cfg, out / "run_main", store=store, progress=progress)
+    if minutes is not None:  # what the main model left of the budget
+        left = max(60.0 * minutes - main["seconds"], 30.0)
+        cross_cfg = apply_overrides(cross_cfg, [f"train.time_limit_s={left}"])
     print(f"[2/3] training the cross-clip model (no test2.bvh), work dir {out / 'run_cross_clip'}")
     cross = train_and_evaluate(cross_cfg, out / "run_cross_clip", store=store, progress=progress)
 
@@ -123,7 +135,8 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
                                                  predict_fn=_predictor(cross), window=window),
         "cross_clip_fill": evaluate_sequences(cross_seqs, sk, FILL, predict_fn=_predictor(cross),
                                               window=window),
-        "training": {"main": _train_summary(main), "cross_clip": _train_summary(cross)},
+        "training": {"main": _train_summary(main), "cross_clip": _train_summary(cross),
+                     "budget_minutes": minutes, "main_share": MAIN_SHARE},
         "store": str(store.path),
         "units": "mm (MPJPE, PA-MPJPE), mm/frame^2 (accel), degrees (rot_error_deg)",
         "protocol": "joint positions by forward kinematics with the root at the origin; "

@@ -361,8 +361,18 @@ class _Keys:
 
 
 def _dropout(layer: nnx.Dropout, x, key):
-    # Keys are passed at call time; the layers themselves hold no RNG state.
-    return layer(x, deterministic=key is None, rngs=key)
+    """Inverted dropout at `layer.rate` with the call-time `key` (None = identity).
+
+    Keeps an element when 32 random bits are >= rate * 2**32: one integer compare per element,
+    no float uniform (nnx.Dropout's bernoulli converts bits to floats first). The bits come from
+    whatever PRNG impl `key` has (the trainer's is "unsafe_rbg", XLA's RngBitGenerator).
+    """
+    rate = float(layer.rate)
+    if key is None or rate == 0.0:
+        return x
+    bits = jax.random.bits(key, x.shape, jnp.uint32)
+    keep = bits >= np.uint32(min(round(rate * 2.0 ** 32), 2 ** 32 - 1))
+    return jnp.where(keep, x * jnp.asarray(1.0 / (1.0 - rate), x.dtype), jnp.zeros((), x.dtype))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -391,7 +401,7 @@ class Attention(nnx.Module):
         B, T, _ = x.shape
         qkv = self.to_qkv(x).reshape(B, T, 3, self.num_heads, self.head_dim)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]                  # (B, T, H, Dh)
-        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32)
+        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)
         logits = logits * (self.head_dim ** -0.5)
         # Finite fill (not -inf): with every key masked the softmax is uniform, never NaN.
         logits = jnp.where(key_mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
@@ -538,8 +548,10 @@ class PoseBERT(nnx.Module):
         inputs = jnp.where(visible[..., None], inputs, 0.0)
         keys = _Keys(dropout_key)
 
-        x = self.embed(inputs)
-        x = jnp.where(visible[..., None], x, self.mask_token[...].astype(x.dtype))
+        # The residual stream stays float32 under bf16 compute (only the matmuls and their
+        # outputs are bf16): mixed precision with f32 accumulation of the residual sums.
+        x = self.embed(inputs).astype(jnp.float32)
+        x = jnp.where(visible[..., None], x, self.mask_token[...])
         if cfg.pos_encoding == "learned":
             x = x + self.pos_embedding[:, :T].astype(x.dtype)
         elif cfg.pos_encoding == "sine":

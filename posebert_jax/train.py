@@ -14,6 +14,7 @@ The dropout key of step s is
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 import time
@@ -92,6 +93,52 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(o.clip_norm), adam) if o.clip_norm else adam
 
 
+# ------------------------------------------------------------------------------ precision
+def bf16_hardware() -> str | None:
+    """What makes bf16 matmuls fast here: an accelerator, or the CPU flags amx_bf16 /
+    avx512_bf16 (/proc/cpuinfo); None when bf16 would be emulated (slower than fp32)."""
+    platform = jax.devices()[0].platform
+    if platform != "cpu":
+        return platform
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+    flags = set(next((l.split(":", 1)[1].split() for l in text.splitlines()
+                      if l.startswith("flags")), []))
+    return next((f for f in ("amx_bf16", "avx512_bf16") if f in flags), None)
+
+
+@functools.lru_cache(maxsize=None)
+def bf16_is_faster(m: int, k: int, n: int, reps: int = 5) -> bool:
+    """Probe: is a jitted (m, k) @ (k, n) matmul faster in bf16 (f32 accumulation) than fp32?
+    Min of `reps` timings each (robust to a shared machine); cached per shape."""
+    def best(dtype):
+        a, b = jnp.ones((m, k), dtype), jnp.ones((k, n), dtype)
+        f = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
+        f(a, b).block_until_ready()
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            f(a, b).block_until_ready()
+            ts.append(time.perf_counter() - t0)
+        return min(ts)
+    return best(jnp.bfloat16) < best(jnp.float32)
+
+
+def resolve_precision(precision: str, model_cfg: PoseBERTConfig, tokens: int) -> PoseBERTConfig:
+    """The model config the trainer computes with, for `train.precision`:
+    "fp32" keeps `model.dtype` (float32 unless set); "bf16" sets bfloat16 (bf16 matmuls and
+    activations, f32 master weights, f32 residual stream and loss); "auto" sets bfloat16 only
+    where `bf16_hardware()` exists and `bf16_is_faster` on the model's widest matmul at
+    `tokens` rows (B * T), so it never picks the slower one."""
+    if precision == "bf16" or (
+            precision == "auto" and bf16_hardware() is not None and bf16_is_faster(
+                max(tokens, 64), model_cfg.dim, 3 * model_cfg.num_heads * model_cfg.head_dim)):
+        return dataclasses.replace(model_cfg, dtype="bfloat16")
+    return model_cfg
+
+
 # ------------------------------------------------------------------------------ model setup
 def resolve_model_config(cfg: Config, store: MotionStore) -> PoseBERTConfig:
     """Fills the data-dependent model fields: input/output sizes and the mean pose."""
@@ -116,12 +163,17 @@ class Trainer:
 
     def __init__(self, cfg: Config, model_cfg: PoseBERTConfig, skeleton=None):
         self.cfg = cfg
-        self.model_cfg = model_cfg
+        model_cfg = resolve_precision(getattr(cfg.train, "precision", "fp32"), model_cfg,
+                                      cfg.train.batch_size * cfg.data.window)
+        self.model_cfg = model_cfg  # as computed with (train.precision resolved into .dtype)
         model = build_model(model_cfg, nnx.Rngs(cfg.train.seed))  # model_cfg.arch picks it
-        self.graphdef, params, self.rest = nnx.split(model, nnx.Param, ...)
+        # The model holds only nnx.Param state (no RNG, no buffers): params is all of it.
+        self.graphdef, params = nnx.split(model, nnx.Param)
         self.tx = make_optimizer(cfg)
         self.init_params = params
-        self.base_key = jax.random.key(cfg.train.seed)
+        # Dropout bits from XLA's RngBitGenerator ("unsafe_rbg") instead of threefry's unrolled
+        # rounds; still a pure function of (seed, step), so a resumed run draws the same masks.
+        self.base_key = jax.random.key(cfg.train.seed, impl="unsafe_rbg")
         kw = dict(masked_weight=cfg.train.masked_weight, translation_weight=cfg.train.translation_weight,
                   position_weight=cfg.train.position_weight, joint_positions=None)
         if skeleton is not None:
@@ -136,13 +188,13 @@ class Trainer:
         return TrainState(params, self.tx.init(params), 0)
 
     def model(self, params) -> PoseBERT:
-        return nnx.merge(self.graphdef, params, self.rest)
+        return nnx.merge(self.graphdef, params)
 
     def _train_step(self, params, opt_state, batch, step):
         key = jax.random.fold_in(self.base_key, step)
 
         def loss_fn(p):
-            out = nnx.merge(self.graphdef, p, self.rest)(batch["inputs"], batch["mask"] * batch["valid"],
+            out = nnx.merge(self.graphdef, p)(batch["inputs"], batch["mask"] * batch["valid"],
                                                           dropout_key=key)
             return self._loss(out, batch)
 
@@ -153,11 +205,11 @@ class Trainer:
         return params, opt_state, metrics
 
     def _eval_step(self, params, batch):
-        out = nnx.merge(self.graphdef, params, self.rest)(batch["inputs"], batch["mask"] * batch["valid"])
+        out = nnx.merge(self.graphdef, params)(batch["inputs"], batch["mask"] * batch["valid"])
         return self._loss(out, batch)[1]
 
     def _predict(self, params, inputs, mask):
-        out = nnx.merge(self.graphdef, params, self.rest)(inputs, mask)
+        out = nnx.merge(self.graphdef, params)(inputs, mask)
         return {k: v for k, v in out.items() if not k.startswith("layers")}
 
     def evaluate(self, params, batches: list[dict]) -> dict:

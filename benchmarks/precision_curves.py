@@ -1,0 +1,92 @@
+"""fp32 vs bf16 mixed precision: loss curves side by side (same seed, same batches).
+
+    python benchmarks/precision_curves.py --preset tiny --steps 300
+    python benchmarks/precision_curves.py --preset lafan --steps 200 [--store DIR]
+
+Trains the preset's model with train.precision=fp32 and =bf16 on the same stream of batches
+(the preset's data pipeline over a synthetic store of its skeleton size, or --store), and
+prints the mean training loss per block of steps for both, their ratio, and the seed-to-seed
+spread of fp32 itself (a second fp32 run with another dropout seed) as the noise yardstick.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from posebert_jax import bench
+from posebert_jax.config import apply_overrides, load_config
+from posebert_jax.data import make_train_dataset
+from posebert_jax.store import MotionStore
+from posebert_jax.train import Trainer, resolve_model_config
+
+
+def synthetic_store(path: Path, J: int, split: str) -> Path:
+    from posebert_jax.np_rotations import rotvec_to_rotmat
+    from posebert_jax.store import write_store
+    rng = np.random.default_rng(0)
+
+    def seq(n, k, s):
+        t = np.arange(n)[:, None, None]
+        rv = 0.5 * np.sin(rng.uniform(0.02, 0.2, (1, J, 3)) * t + rng.normal(size=(1, J, 3)))
+        return dict(name=f"s{k}", split=s, clip=f"s{k}.bvh", rotmats=rotvec_to_rotmat(rv),
+                    root_translation=np.cumsum(rng.normal(0, 0.01, (n, 3)), 0))
+
+    return write_store(path, name="curves", skeleton=bench.chain_skeleton(J), fps=30,
+                       sequences=[seq(4000, 0, split), seq(1000, 1, "val")], source="synthetic")
+
+
+def curve(cfg, store, steps: int, dropout_seed: int) -> tuple[np.ndarray, float]:
+    model_cfg = resolve_model_config(cfg, store)
+    cfg = dataclasses.replace(cfg, model=model_cfg)
+    tr = Trainer(cfg, model_cfg, store.skeleton)
+    tr.base_key = jax.random.key(dropout_seed, impl="unsafe_rbg")
+    ds = make_train_dataset(store, cfg.data.train_split, window=cfg.data.window,
+                            batch_size=cfg.train.batch_size, seed=0, data_cfg=cfg.data,
+                            mask_cfg=cfg.mask, aug_cfg=cfg.augment)
+    it = iter(ds)
+    st = tr.init_state()
+    p, o = st.params, st.opt_state
+    losses = []
+    t0 = time.perf_counter()
+    for s in range(steps):
+        b = {k: jnp.asarray(v) for k, v in next(it).items()}
+        p, o, m = tr.train_step(p, o, b, jnp.asarray(s))
+        losses.append(m["loss"])
+    losses = np.asarray(jax.device_get(losses))
+    return losses, time.perf_counter() - t0
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--block", type=int, default=50)
+    ap.add_argument("--store", default=None)
+    a = ap.parse_args()
+    base = apply_overrides(load_config(a.preset), [f"train.steps={a.steps}"])
+    with tempfile.TemporaryDirectory() as d:
+        store = MotionStore.open(a.store or synthetic_store(Path(d) / "s", base.model.num_joints,
+                                                             base.data.train_split))
+        runs = {}
+        for name, prec, seed in (("fp32", "fp32", 0), ("bf16", "bf16", 0), ("fp32_seed1", "fp32", 1)):
+            cfg = apply_overrides(base, [f"train.precision={prec}"])
+            runs[name] = curve(cfg, store, a.steps, seed)
+            print(f"{name}: {runs[name][1]:.1f} s for {a.steps} steps")
+    nb = a.steps // a.block
+    print(f"\n{a.preset}: mean training loss per {a.block} steps")
+    print(f"{'steps':>10} {'fp32':>10} {'bf16':>10} {'bf16/fp32':>10} {'fp32 seed 1':>12} {'seed1/fp32':>11}")
+    for i in range(nb):
+        sl = slice(i * a.block, (i + 1) * a.block)
+        f, b, f1 = (float(np.mean(runs[k][0][sl])) for k in ("fp32", "bf16", "fp32_seed1"))
+        print(f"{i * a.block:>4}-{(i + 1) * a.block:<5} {f:10.4f} {b:10.4f} {b / f:10.3f} {f1:12.4f} {f1 / f:11.3f}")
+
+
+if __name__ == "__main__":
+    main()
