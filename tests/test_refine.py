@@ -279,3 +279,48 @@ def test_exported_weights_refine_like_the_run(run_dir, tmp_path):
     assert _cli("--model", tmp_path / "junk.npz", "--input", tmp_path / "in.npz",
                 "--out", tmp_path / "c.npz") == 2
     assert not (tmp_path / "c.npz").exists()
+
+
+@pytest.mark.parametrize("representation", ["keypoints3d", "keypoints3d+2d"])
+def test_keypoint_models_refine_joints3d(tmp_path, representation):
+    """joints3d in -> rotmats (the regressed rotations) + joints3d (their FK at the input's root
+    and bone scale) out; missing frames filled. Untrained model: the contract, not accuracy."""
+    import functools
+
+    from posebert_jax.config import apply_overrides, load_config
+    from posebert_jax.np_rotations import forward_kinematics
+    from posebert_jax.skeleton import Skeleton
+    from posebert_jax.store import MotionStore, write_store
+    from posebert_jax.train import Trainer, resolve_model_config
+    arms = Skeleton(("Hips", "Spine", "LeftArm", "RightArm"), (-1, 0, 1, 1),
+                    np.array([[0, 1.0, 0], [0, 0.4, 0], [0.2, 0.1, 0], [-0.2, 0.1, 0]]))
+    R, root = _motion(60)
+    path = write_store(tmp_path / "s", name="arms", skeleton=arms, fps=30.0, source="test",
+                       sequences=[dict(name="s0", split="train", rotmats=R, root_translation=root)],
+                       extra_manifest={"up_axis": "y"})
+    store = MotionStore.open(path)
+    cfg = apply_overrides(load_config("tiny"), [f"data.store={str(path)!r}",
+                                                f"data.representation={representation!r}"])
+    trainer = Trainer(cfg, resolve_model_config(cfg, store), store.skeleton)
+    model = RefineModel(functools.partial(trainer.predict, trainer.init_params), cfg.data.window,
+                        representation, 4, trainer.model_cfg.input_dim, store.skeleton, "test",
+                        cfg.data)
+    scale = 1.7
+    P = forward_kinematics(R, arms.offsets.astype(np.float32) * scale, arms.parents,
+                           root + np.array([0, 0, 4.0], np.float32))[1].astype(np.float64)
+    P[20:25] = np.nan
+    inp = tmp_path / "kp.npz"
+    np.savez(inp, joints3d=P)
+    from posebert_jax.refine import refine_file
+    info = refine_file(None, inp, tmp_path / "out.npz", model=model)
+    assert info["observed"] == 55
+    with np.load(tmp_path / "out.npz") as z:
+        J3, Rt = z["joints3d"], z["rotmats"]
+        assert J3.shape == (60, 4, 3) and Rt.shape == (60, 4, 3, 3)
+        assert np.all(np.isfinite(J3)) and np.all(np.isfinite(Rt))
+        obs = np.isfinite(P[:, 0, 0])
+        np.testing.assert_allclose(J3[obs, 0], P[obs, 0], atol=1e-4)      # at the input's root
+        bones = np.linalg.norm(J3[:, 1:] - J3[:, [0, 1, 1]], axis=-1)
+        np.testing.assert_allclose(bones, np.broadcast_to(
+            scale * np.linalg.norm(arms.offsets[1:], axis=-1), bones.shape), rtol=1e-4)
+        assert ("transl" in z.files) == trainer.model_cfg.predict_translation
