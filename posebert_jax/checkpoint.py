@@ -35,6 +35,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from posebert_jax import parallel
 from posebert_jax.workdir import fsync_dir, read_json, write_json
 
 log = logging.getLogger(__name__)
@@ -135,7 +136,7 @@ class RunCheckpointer:
                  read_only: bool = False):
         self.workdir = Path(workdir).absolute()
         self.keep, self.keep_best, self.read_only = keep, keep_best, read_only
-        if not read_only:  # leftovers of a killed save or prune (ours: hidden, our suffixes)
+        if not read_only and parallel.is_primary():  # leftovers of a killed save or prune
             for kind in ("checkpoints", "best"):
                 d = self.workdir / kind
                 for p in (d.glob(".*.partial") if d.is_dir() else ()):
@@ -170,28 +171,34 @@ class RunCheckpointer:
         assert not self.read_only
         final = self.folder(step, best=best)
         partial = final.with_name(f".{step}.partial")
-        final.parent.mkdir(parents=True, exist_ok=True)
-        if partial.exists():
-            shutil.rmtree(partial)
-        partial.mkdir()
+        if parallel.is_primary():  # several processes: one writes the files, all the state
+            final.parent.mkdir(parents=True, exist_ok=True)
+            if partial.exists():
+                shutil.rmtree(partial)
+            partial.mkdir()
+        parallel.sync(f"save {partial}")
         try:
-            _write_state(partial / "state", state)
+            _write_state(partial / "state", parallel.global_tree(state))
         except OSError:
             raise
         except Exception as e:  # Orbax / tensorstore wrap I/O errors in their own types
             raise CheckpointError(f"{partial}: could not write the checkpoint "
                                   f"({type(e).__name__}: {str(e)[:300]})") from e
-        write_json(partial / "run.json", run)
-        write_json(partial / "config.json", config)
-        _write_manifest(partial, step)
-        if final.exists():  # e.g. a best/ an interrupted run wrote for the same step
-            _remove(final)
-        _commit(partial, final)
+        if parallel.is_primary():
+            write_json(partial / "run.json", run)
+            write_json(partial / "config.json", config)
+            _write_manifest(partial, step)
+            if final.exists():  # e.g. a best/ an interrupted run wrote for the same step
+                _remove(final)
+            _commit(partial, final)
+        parallel.sync(f"commit {final}")
         return final
 
     def prune(self, *, best_step: int | None) -> None:
         """Keeps the newest `keep` checkpoints and, in best/, only `best_step` (the best the
         newest checkpoint names). Call after a checkpoint has been committed."""
+        if not parallel.is_primary():
+            return
         for s in self.steps()[:-self.keep]:
             _remove(self.folder(s))
         for s in self.steps(best=True) if self.keep_best else ():
@@ -201,6 +208,8 @@ class RunCheckpointer:
     def set_aside(self, folder: Path) -> Path:
         """Renames a damaged step folder to <step>.damaged[.n] (kept for inspection)."""
         assert not self.read_only
+        if not parallel.is_primary():
+            return folder
         n, dest = 0, folder.with_name(f"{folder.name}.damaged")
         while dest.exists():
             n += 1
@@ -236,7 +245,7 @@ class RunCheckpointer:
         try:
             state = ocp.Checkpointer(ocp.StandardCheckpointHandler()).restore(
                 folder / "state",
-                args=ocp.args.StandardRestore(_abstract(state_like)))
+                args=ocp.args.StandardRestore(_abstract(parallel.global_tree(state_like))))
         except Exception as e:
             raise CheckpointError(f"{folder}: checkpoint does not match this model "
                                   f"({type(e).__name__}: {str(e)[:500]})") from e

@@ -7,6 +7,7 @@ before JAX starts, and this test process (conftest) runs on one device -- the re
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import textwrap
@@ -21,10 +22,11 @@ from posebert_jax import data as data_lib
 from posebert_jax import parallel
 from posebert_jax.config import ConfigError, apply_overrides, load_config
 from posebert_jax.store import MotionStore, write_store
+from posebert_jax.train import Trainer, train_and_evaluate
 
 STEPS = 6  # train steps of the compared runs; the 4-device run also checkpoints at STEPS // 2
 COMMON = ["train.batch_size=8", "train.eval_every=0", f"train.steps={STEPS}",
-          f"ckpt.every={STEPS // 2}", "ckpt.keep=3", "train.log_every=1"]
+          f"ckpt.every={STEPS // 2}", "ckpt.keep=3", "train.log_every=1", "mask.random_pose=False"]
 
 
 def tiny_cfg(store_path, *extra):
@@ -120,3 +122,123 @@ def test_distributed_launch_arguments(monkeypatch):
     monkeypatch.setenv("JAX_NUM_PROCESSES", "two")
     with pytest.raises(ConfigError, match="JAX_NUM_PROCESSES='two' is not an integer"):
         parallel.initialize_distributed()
+
+
+# ------------------------------------------------------------------ 4 devices against 1 device
+# Each child trains COMMON from scratch in OUT/NAME and saves its final parameters to OUT/NAME.npz.
+# Single-process child (4 devices): also tries a batch of 6. Multi-process child (2 processes x 2
+# devices, jax.distributed over localhost, gloo collectives): each process reads its own shard.
+CHILD = textwrap.dedent("""
+    import json, os, sys
+    store, out, name, overrides, rank, port = sys.argv[1:7]
+    import jax
+    jax.config.update("jax_disable_most_optimizations", True)
+    if port:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        from posebert_jax.parallel import initialize_distributed
+        assert initialize_distributed(f"localhost:{port}", 2, int(rank))
+    import numpy as np
+    from posebert_jax.config import ConfigError, apply_overrides, load_config
+    from posebert_jax.train import train_and_evaluate
+    assert jax.device_count() == 4, jax.devices()
+    cfg = apply_overrides(load_config("tiny"), [f"data.store={store!r}", *json.loads(overrides)])
+    res = train_and_evaluate(cfg, os.path.join(out, name), progress=False)
+    leaves = jax.tree.leaves(res["last_params"])
+    report = {"replicated": all(x.sharding.is_fully_replicated and len(x.sharding.device_set) == 4
+                                for x in leaves)}
+    if jax.process_index() == 0:
+        np.savez(os.path.join(out, name + ".npz"), *[np.asarray(x.addressable_data(0))
+                                                      for x in leaves])
+    if not port:
+        try:
+            train_and_evaluate(apply_overrides(cfg, ["train.batch_size=6"]),
+                               os.path.join(out, "bad"), progress=False)
+        except ConfigError as e:
+            report["error"] = str(e)
+        report["bad_workdir_created"] = os.path.exists(os.path.join(out, "bad"))
+    with open(os.path.join(out, f"{name}{rank}.json"), "w") as f:
+        json.dump(report, f)
+""")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _spawn(store_path, out, name, devices, rank="", port=""):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+    return subprocess.Popen([sys.executable, "-c", CHILD, store_path, str(out), name,
+                             json.dumps(COMMON), str(rank), str(port)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _params(path):
+    with np.load(path) as z:
+        return [z[f"arr_{i}"] for i in range(len(z.files))]
+
+
+def _run_records(workdir):
+    rows = [json.loads(x) for x in (Path(workdir) / "metrics.jsonl").read_text().splitlines()]
+    return [r for r in rows if r["kind"] == "run"]
+
+
+def _describe(n, batch, processes=1):
+    return {"num_devices": n, "mesh": {"shape": {"data": n}, "axis_names": ["data"]},
+            "process_count": processes, "device_kind": "cpu", "global_batch": batch,
+            "per_device_batch": batch // n}
+
+
+@pytest.fixture(scope="module")
+def store_path(tmp_path_factory):
+    return write_tiny_store(tmp_path_factory.mktemp("store") / "tiny")
+
+
+def test_four_devices_match_one_and_their_checkpoints_resume_on_one(store_path, tmp_path):
+    """Same seed, same global batch of 8, 6 steps: 1 process x 4 devices and 2 processes x 2
+    devices (subprocesses) give this 1-device process's parameters within float tolerance; their
+    step-3 checkpoints, resumed here on 1 device, reach the same step-6 parameters; a batch of 6
+    on 4 devices is refused before the work dir is created. (No random-pose replacement: it
+    draws per batch, so processes holding half batches would draw differently -- everything
+    else is drawn per window and identical for any process count.)"""
+    port = _free_port()
+    children = [_spawn(store_path, tmp_path, "four", 4),
+                *[_spawn(store_path, tmp_path, "multi", 2, rank, port) for rank in (0, 1)]]
+    try:  # the 1-device reference runs here meanwhile
+        assert jax.device_count() == 1
+        one = train_and_evaluate(tiny_cfg(store_path), tmp_path / "one", progress=False)
+        outs = [c.communicate(timeout=400)[0] for c in children]
+    finally:
+        for c in children:
+            c.kill()
+    for c, out in zip(children, outs):
+        assert c.returncode == 0, out[-3000:]
+    p1 = _leaves(one["last_params"])
+    init = _leaves(Trainer(one["config"], one["model_config"]).init_state().params)
+    assert max(np.max(np.abs(a - b)) for a, b in zip(p1, init)) > 1e-3  # training moved them
+    four, multi = _params(tmp_path / "four.npz"), _params(tmp_path / "multi.npz")
+    for a, b, c in zip(p1, four, multi):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(c, a, rtol=1e-4, atol=1e-5)
+    reports = [json.loads((tmp_path / f).read_text()) for f in ("four.json", "multi0.json",
+                                                                 "multi1.json")]
+    assert all(r["replicated"] for r in reports)
+    assert "train.batch_size=6 is not divisible by the 4 devices" in reports[0]["error"]
+    assert not reports[0]["bad_workdir_created"]
+    assert _run_records(tmp_path / "four") == [{"step": 0, "kind": "run", **_describe(4, 8)}]
+    assert _run_records(tmp_path / "multi") == [{"step": 0, "kind": "run", **_describe(4, 8, 2)}]
+    assert _run_records(tmp_path / "one")[0]["num_devices"] == 1
+
+    for name, ref in (("four", four), ("multi", multi)):  # resume step 3 on this 1-device process
+        resumed = tmp_path / f"{name}_resumed"
+        shutil.copytree(tmp_path / name, resumed)
+        shutil.rmtree(resumed / "checkpoints" / str(STEPS))
+        res = train_and_evaluate(tiny_cfg(store_path), resumed, progress=False)
+        assert res["steps"] == STEPS
+        for a, b, c in zip(_leaves(res["last_params"]), ref, p1):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(a, c, rtol=1e-4, atol=1e-5)
+        assert [(r["step"], r["num_devices"]) for r in _run_records(resumed)] == \
+            [(0, 4), (STEPS // 2, 1)]
