@@ -195,8 +195,8 @@ def test_kill_9_at_the_first_best_save_and_mid_save_resumes_exactly(store_path, 
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     ref_res, ref_summary, _, _ = reference
-    rows = [json.loads(x) for x in (wd / "metrics.jsonl").read_text().splitlines()]
-    assert rows(rows) == ref_summary["history"]
+    logged = [json.loads(x) for x in (wd / "metrics.jsonl").read_text().splitlines()]
+    assert rows(logged) == ref_summary["history"]
     _, last, _ = load_trained(wd, best=False)
     _, best, _ = load_trained(wd)
     assert same_arrays(last, ref_res["last_params"]) and same_arrays(best, ref_res["params"])
