@@ -777,6 +777,15 @@ def main(args) -> int:
                   f"with {ost.best_params} ({ost.best_trial.user_attrs.get('workdir')})")
         return 0
     check_points(study, extra)
+    if args.print_commands and study.search and not study.points:
+        # adaptive trials have no fixed list: print the command of one search worker (start it on
+        # as many processes / hosts as wanted; they share the study through the storage)
+        worker = ["posebert-jax", "sweep", str(study.path), "--out", str(out), "--search",
+                  str(max(args.search, 1)), "--storage", args.storage or str(out / "optuna.journal"),
+                  "--no-progress"] + (["--set", *args.overrides] if args.overrides else []) + (
+                  ["--steps", str(args.steps)] if args.steps else [])
+        print(shlex.join(worker))
+        return 0
     if args.print_commands:
         try:
             for p in study.points:
