@@ -486,6 +486,11 @@ def _result_row(study: Study, point: dict, workdir: Path) -> dict:
     if not path.exists():
         if (workdir / LOG_FILE).exists():
             row["status"] = "failed or running"
+        vals = [r for r in _val_curve(workdir, 0) if r.get("kind") == "val"]
+        if vals:  # unfinished: how far it got (validation only; no test scores yet)
+            best = min(vals, key=lambda r: r["loss"])
+            row.update(status=f"unfinished (step {vals[-1]['step']})", steps=vals[-1]["step"],
+                       best_step=best["step"], best_val_loss=best["loss"])
         return row
     r = json.loads(path.read_text())
     s = r.get("scores", {})
@@ -558,7 +563,8 @@ def format_markdown(study: Study, rows: list[dict]) -> str:
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         if r["status"] != "done":
-            cells = [r["label"], r["status"]] + ["-"] * (len(head) - 2)
+            cells = ([r["label"], r["status"], _fmt(r["best_val_loss"], 4)]
+                     + ["-"] * (len(head) - 3))
         else:
             cells = [r["label"], _fmt(r["steps"]), _fmt(r["best_val_loss"], 4),
                      _fmt(r["denoise_mpjpe"]), _fmt(r["denoise_accel"], 2), _fmt(r["fill_mpjpe"]),
