@@ -15,6 +15,8 @@ whose "model" entry holds every option of the forward pass. Kernels are (in, out
 
 The maths is the JAX model's (posebert_jax/model.py) in inference mode (no dropout), computed in
 float64 by default; it matches the JAX float32 model to ~1e-6 relative (tests/test_export.py).
+Its matrix products go through NumPy's BLAS: on a machine busy with other work, a single BLAS
+thread (OPENBLAS_NUM_THREADS=1) was 14x faster per window than the default thread pool.
 """
 from __future__ import annotations
 
