@@ -111,16 +111,24 @@ def bf16_hardware() -> str | None:
 
 @functools.lru_cache(maxsize=None)
 def bf16_is_faster(m: int, k: int, n: int, reps: int = 5) -> bool:
-    """Probe: is a jitted (m, k) @ (k, n) matmul faster in bf16 (f32 accumulation) than fp32?
-    Min of `reps` timings each (robust to a shared machine); cached per shape."""
+    """Probe: is the forward + backward of a (m, k) -> GELU(n) -> (m, k) MLP faster with bf16
+    matmuls (f32 weights and loss) than in fp32? The backward's weight-gradient matmuls matter:
+    on XLA:CPU with AMX a forward-only bf16 matmul is several times faster, while the whole
+    train step was slower in bf16 (the SPEED note). Min of `reps` timings; cached per shape."""
     def best(dtype):
-        a, b = jnp.ones((m, k), dtype), jnp.ones((k, n), dtype)
-        f = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
-        f(a, b).block_until_ready()
+        x = jnp.ones((m, k), jnp.float32)
+        w1, w2 = jnp.full((k, n), 0.01, jnp.float32), jnp.full((n, k), 0.01, jnp.float32)
+
+        def loss(w1, w2):
+            h = jax.nn.gelu(jnp.dot(x.astype(dtype), w1.astype(dtype)), approximate=False)
+            return jnp.sum(jnp.dot(h, w2.astype(dtype)).astype(jnp.float32) ** 2)
+
+        f = jax.jit(jax.grad(loss, argnums=(0, 1)))
+        jax.block_until_ready(f(w1, w2))
         ts = []
         for _ in range(reps):
             t0 = time.perf_counter()
-            f(a, b).block_until_ready()
+            jax.block_until_ready(f(w1, w2))
             ts.append(time.perf_counter() - t0)
         return min(ts)
     return best(jnp.bfloat16) < best(jnp.float32)
@@ -337,7 +345,7 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
     val_batches = [dp.put_batch(b, same_on_every_process=True)
                    for b in (make_val_batches(cfg, store) if cfg.train.eval_every else [])]
     workdir.mkdir(parents=True, exist_ok=True)
-    with parallel.on_primary(WorkdirLock(workdir)):  # several processes: process 0 holds it
+    with WorkdirLock(workdir):
         return _train_locked(cfg, workdir, trainer, iter(ds), val_batches, progress, dp)
 
 
@@ -360,7 +368,7 @@ def _train_locked(cfg: Config, workdir: Path, trainer: Trainer, data_iter, val_b
                   config=cfg_dict, best=best)
 
     t, patience = cfg.train, cfg.train.early_stop_patience
-    mlog = MetricsLog(workdir) if parallel.is_primary() else parallel.NullLog()
+    mlog = MetricsLog(workdir)
     if loop.step < t.steps and not loop.stopped:
         mlog.write(loop.step, "run", dp.describe())  # devices and mesh of this (re)start
     bar = tqdm(total=t.steps, initial=loop.step, disable=not progress, desc="train",
