@@ -32,7 +32,7 @@ preset for 5000 steps (best validation step near the end, see its report).
 """
 # The starting point: the paper's recipe (12.5% average block masking, 0.05 rad noise on every
 # window, 10% random poses, rotation loss only) on a D=256 model that regresses from its input
-# (the design notes' measured lever), masked frames copied from the nearest visible one.
+# (the measured lever), masked frames copied from the nearest visible one.
 PAPER_FROM_INPUT = ["model.dim=256", "model.num_heads=4", "model.head_dim=64", "model.mlp_dim=512",
                     "model.init_fill='nearest'", "model.start_filter=0",
                     "mask.random_pose=True", "mask.noise_prob=1.0", "mask.mask_upper=0.25",
