@@ -612,7 +612,10 @@ def plot_axis(study: Study, rows: list[dict], path: Path) -> Path | None:
     except ImportError:
         return None
     xs = [p.get(axis) if axis else r["label"] for p, r in done]
-    numeric = axis is not None and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in xs)
+    numeric = (axis is not None and len(set(xs)) == len(xs)  # repeated values: one tick a point
+               and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in xs))
+    if not numeric:
+        xs = [r["label"] for _, r in done]
     pos = xs if numeric else list(range(len(xs)))
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for key, lab in (("denoise_mpjpe", "denoise"), ("fill_mpjpe", "fill"),
@@ -624,7 +627,7 @@ def plot_axis(study: Study, rows: list[dict], path: Path) -> Path | None:
         ax.set_xticks(pos, [str(x) for x in xs], rotation=30, ha="right", fontsize=7)
     elif len(set(xs)) > 2 and min(xs) > 0 and max(xs) / min(xs) >= 8:
         ax.set_xscale("log", base=2)
-    ax.set_xlabel(axis or "point")
+    ax.set_xlabel(axis if numeric else "point")
     ax.set_ylabel("test MPJPE (mm)")
     ax.set_title(study.name)
     ax.grid(alpha=0.3)
