@@ -345,7 +345,7 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
     val_batches = [dp.put_batch(b, same_on_every_process=True)
                    for b in (make_val_batches(cfg, store) if cfg.train.eval_every else [])]
     workdir.mkdir(parents=True, exist_ok=True)
-    with WorkdirLock(workdir):
+    with parallel.on_primary(WorkdirLock(workdir)):  # several processes: process 0 holds it
         return _train_locked(cfg, workdir, trainer, iter(ds), val_batches, progress, dp)
 
 
@@ -368,7 +368,7 @@ def _train_locked(cfg: Config, workdir: Path, trainer: Trainer, data_iter, val_b
                   config=cfg_dict, best=best)
 
     t, patience = cfg.train, cfg.train.early_stop_patience
-    mlog = MetricsLog(workdir)
+    mlog = MetricsLog(workdir) if parallel.is_primary() else parallel.NullLog()
     if loop.step < t.steps and not loop.stopped:
         mlog.write(loop.step, "run", dp.describe())  # devices and mesh of this (re)start
     bar = tqdm(total=t.steps, initial=loop.step, disable=not progress, desc="train",
