@@ -296,8 +296,18 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
+def _config_defaults() -> dict:
+    """Flattened defaults of every config field: the value a key had before it existed."""
+    from posebert_jax.config import Config, to_dict
+    return _flatten(to_dict(Config()))
+
+
 def _check_compatible(folder: Path, saved: dict, current: dict) -> None:
     a, b = _flatten(saved), _flatten(current)
+    # A field added to the config after the checkpoint was written is absent from it; new
+    # fields default to the old behaviour, so the checkpoint had the default.
+    defaults = _config_defaults()
+    a.update({k: defaults[k] for k in b if k not in a and k in defaults})
     diffs = [f"{k}: checkpoint {a.get(k)!r} vs now {b.get(k)!r}" for k in sorted(set(a) | set(b))
              if k not in RESUMABLE_CHANGES and json.dumps(a.get(k)) != json.dumps(b.get(k))]
     # A cosine schedule whose horizon is train.steps would bend differently after a resume.

@@ -107,3 +107,20 @@ def test_checkpoint_without_manifest_is_refused(store_path, tmp_path, shared_tra
         load_trained(wd, best=False)
     with pytest.raises(CheckpointError, match="no MANIFEST.json"):
         train_and_evaluate(tiny_cfg(store_path, "train.steps=8", *COMMON), wd, progress=False)
+
+
+def test_a_config_field_added_after_the_checkpoint_counts_as_its_default(tmp_path):
+    """A checkpoint written before a config field existed lacks that key: it had the default
+    behaviour, so it stays resumable; a key it has with another value is still a mismatch."""
+    from posebert_jax.checkpoint import _check_compatible
+    from posebert_jax.config import Config, apply_overrides, to_dict
+    now = to_dict(Config())
+    old = to_dict(Config())
+    del old["train"]["precision"]            # written by a version without train.precision
+    _check_compatible(tmp_path, old, now)    # no error
+    changed = to_dict(apply_overrides(Config(), ["train.precision='bf16'"]))
+    with pytest.raises(CheckpointError, match="train.precision: checkpoint 'fp32' vs now 'bf16'"):
+        _check_compatible(tmp_path, old, changed)
+    old["optim"]["lr"] = 0.5
+    with pytest.raises(CheckpointError, match="optim.lr"):
+        _check_compatible(tmp_path, old, now)
