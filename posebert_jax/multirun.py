@@ -5,8 +5,10 @@
     posebert-jax sweep experiments/STUDY.py --vmap 8     # groups a study's points by 8
     python -m posebert_jax.multirun --k 8 --steps 30    # throughput: K vmapped vs K sequential
 
-Small models leave a CPU mostly idle between tiny matmuls; K runs that share every shape
-train as one program whose parameters and optimizer state carry a leading (K, ...) axis. What may
+K runs that share every shape train as one program whose parameters and optimizer state carry
+a leading (K, ...) axis. Measured on a 2-core CPU with the `lafan` preset, K=8 is *not* faster
+than 8 lone runs (0.6-0.85x the throughput, `python -m posebert_jax.multirun`): use it where
+small models leave the device idle (accelerators), and `sweep --jobs` on such CPUs. What may
 differ between the members (`VMAPPABLE`): the seed (init, dropout, data order), the learning
 rate (optimizer updates are linear in it: each member's update is the shared optimizer's update
 times lr_k / lr_0, the same optimizer state layout as a lone run), the masked / translation
