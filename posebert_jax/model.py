@@ -361,18 +361,10 @@ class _Keys:
 
 
 def _dropout(layer: nnx.Dropout, x, key):
-    """Inverted dropout at `layer.rate` with the call-time `key` (None = identity).
-
-    Keeps an element when 32 random bits are >= rate * 2**32: one integer compare per element,
-    no float uniform (nnx.Dropout's bernoulli converts bits to floats first). The bits come from
-    whatever PRNG impl `key` has (the trainer's is "unsafe_rbg", XLA's RngBitGenerator).
-    """
-    rate = float(layer.rate)
-    if key is None or rate == 0.0:
-        return x
-    bits = jax.random.bits(key, x.shape, jnp.uint32)
-    keep = bits >= np.uint32(min(round(rate * 2.0 ** 32), 2 ** 32 - 1))
-    return jnp.where(keep, x * jnp.asarray(1.0 / (1.0 - rate), x.dtype), jnp.zeros((), x.dtype))
+    # Keys are passed at call time; the layers themselves hold no RNG state. (An integer-threshold
+    # mask on "unsafe_rbg" bits measured no faster here -- 1.025x, within noise -- and its bits
+    # change under vmap and sharding, so the threefry-keyed nnx.Dropout stays.)
+    return layer(x, deterministic=key is None, rngs=key)
 
 
 # ----------------------------------------------------------------------------------------------

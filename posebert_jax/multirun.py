@@ -19,9 +19,9 @@ be evaluated, exported or resumed by `posebert-jax train` as if it had run alone
 
 The step is `Trainer._train_step` itself, called with a per-member view of the trainer (its dropout
 key, optimizer and loss replaced by the member's traced values), so it follows the lone run's
-step whatever it computes. Caveat: the Trainer draws dropout bits with the "unsafe_rbg" generator,
-whose vmapped bits differ from the unbatched ones, so with dropout > 0 a member is statistically,
-not bitwise, the lone run (tests check bitwise-level agreement at dropout 0).
+step whatever it computes. The Trainer's dropout keys are threefry keys, whose bits are the same
+under vmap, so a member draws the lone run's dropout masks too (the equivalence test runs at
+dropout 0 to keep its tolerance tight and independent of that).
 """
 from __future__ import annotations
 

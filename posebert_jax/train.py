@@ -179,9 +179,9 @@ class Trainer:
         self.graphdef, params = nnx.split(model, nnx.Param)
         self.tx = make_optimizer(cfg)
         self.init_params = params
-        # Dropout bits from XLA's RngBitGenerator ("unsafe_rbg") instead of threefry's unrolled
-        # rounds; still a pure function of (seed, step), so a resumed run draws the same masks.
-        self.base_key = jax.random.key(cfg.train.seed, impl="unsafe_rbg")
+        # Threefry (the default): the dropout key of step s is fold_in(key(seed), s), so a resumed
+        # run draws the same masks, and the bits do not change under vmap (K-runs) or sharding.
+        self.base_key = jax.random.key(cfg.train.seed)
         kw = dict(masked_weight=cfg.train.masked_weight, translation_weight=cfg.train.translation_weight,
                   position_weight=cfg.train.position_weight, joint_positions=None)
         if skeleton is not None:
