@@ -1,6 +1,6 @@
-"""SMPL / MANO body models: loading the real files and linear blend skinning (LBS) in JAX.
+"""SMPL / MANO body models: the JAX BodyModel and linear blend skinning (LBS).
 
-Loading (`load_body_model`) reads the official SMPL / MANO `.pkl` files (latin1 pickles written by
+Loading (`load_body_model`, through `body_model_io`, which has no JAX) reads the official SMPL / MANO `.pkl` files (latin1 pickles written by
 Python 2, whose arrays may be chumpy `Ch` objects or scipy sparse matrices) without chumpy
 installed, and `.npz` files holding the same keys:
 
@@ -19,16 +19,12 @@ dimensions, jit/vmap/grad-safe; `BodyModel` is a pytree (its `parents` and `kind
 """
 from __future__ import annotations
 
-import io
-import os
-import pickle
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from posebert_jax.body_model_io import MANO_KEYS, REQUIRED_KEYS, BodyModelFormatError, read_body_model
 from posebert_jax.kinematics import forward_kinematics
 from posebert_jax.rotations import rotvec_to_rotmat
 from posebert_jax.skeleton import (MANO_JOINT_NAMES, MANO_PARENTS, SMPL_JOINT_NAMES,
@@ -46,14 +42,7 @@ __all__ = [
 # thumb, index, middle, ring, pinky.
 MANO_FINGERTIP_VERTEX_IDS: tuple[int, ...] = (744, 320, 443, 554, 671)
 
-REQUIRED_KEYS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights",
-                 "kintree_table", "f")
-MANO_KEYS = ("hands_components", "hands_mean")
-_ROOT_SENTINELS = (-1, 2**32 - 1)  # Python-2 SMPL files store the root's parent as uint32 -1
 
-
-class BodyModelFormatError(ValueError):
-    """A body-model file is unreadable, lacks a key or has an array of the wrong shape."""
 
 
 @struct.dataclass
@@ -97,166 +86,23 @@ class BodyModel:
 
 
 # --------------------------------------------------------------------------------------------
-# Loading
-
-class _ChumpyStub:
-    """Stands in for any chumpy class while unpickling: keeps the pickled state.
-
-    A pickled chumpy `Ch` is `NEWOBJ(chumpy.ch.Ch)` + `BUILD(state)` with the value in state["x"].
-    """
-
-    def __init__(self, *args, **kwargs):  # protocol-0/1 pickles may call the class
-        self.state = {}
-
-    def __setstate__(self, state):
-        if isinstance(state, tuple) and len(state) == 2:  # (dict state, slot state)
-            merged = {}
-            for part in state:
-                if isinstance(part, dict):
-                    merged.update(part)
-            state = merged
-        self.state = state if isinstance(state, dict) else {"x": state}
-
-
-class _BodyModelUnpickler(pickle.Unpickler):
-    """Maps chumpy classes to `_ChumpyStub` and old module paths to their modern homes."""
-
-    def find_class(self, module, name):
-        if module == "chumpy" or module.startswith("chumpy."):
-            return _ChumpyStub
-        if module.startswith("scipy.sparse"):
-            # Old scipy module paths (scipy.sparse.csc, .csr, ...) moved to private modules.
-            import scipy.sparse
-            if hasattr(scipy.sparse, name):
-                return getattr(scipy.sparse, name)
-        if module.startswith("numpy.core"):  # numpy 2 renamed numpy.core -> numpy._core
-            module = "numpy._core" + module[len("numpy.core"):]
-        return super().find_class(module, name)
-
-
-def _to_ndarray(value: Any, path, key: str) -> np.ndarray:
-    """A loaded value (ndarray, chumpy stub, scipy sparse, list) -> a dense ndarray."""
-    for _ in range(8):  # a Ch's "x" may itself be a Ch
-        if not isinstance(value, _ChumpyStub):
-            break
-        if "x" not in value.state:
-            raise BodyModelFormatError(
-                f"{path}: key {key!r} is a chumpy expression without a stored value "
-                f"(state keys {sorted(value.state)}); only plain chumpy.Ch arrays can be read")
-        value = value.state["x"]
-    if hasattr(value, "toarray") and hasattr(value, "nnz"):  # scipy sparse (any format)
-        value = value.toarray()
-    try:
-        arr = np.asarray(value)
-    except Exception as e:  # pragma: no cover - exotic objects
-        raise BodyModelFormatError(f"{path}: key {key!r} cannot be read as an array ({e})") from e
-    if arr.dtype == object:
-        raise BodyModelFormatError(f"{path}: key {key!r} holds Python objects, not numbers")
-    return arr
-
-
-def _read_raw(path) -> dict:
-    path_s = os.fspath(path)
-    if not os.path.exists(path_s):
-        raise FileNotFoundError(f"{path_s}: no such body-model file")
-    if path_s.endswith(".npz"):
-        try:
-            with np.load(path_s, allow_pickle=False) as z:
-                return {k: z[k] for k in z.files}
-        except ValueError as e:  # object arrays, corrupt zip members
-            raise BodyModelFormatError(f"{path_s}: cannot read the .npz ({e})") from e
-        except Exception as e:
-            raise BodyModelFormatError(f"{path_s}: not a readable .npz file ({e})") from e
-    with open(path_s, "rb") as fh:
-        data = fh.read()
-    try:
-        obj = _BodyModelUnpickler(io.BytesIO(data), encoding="latin1").load()
-    except Exception as e:
-        raise BodyModelFormatError(f"{path_s}: not a readable body-model pickle ({type(e).__name__}: {e})") from e
-    if not isinstance(obj, dict):
-        raise BodyModelFormatError(f"{path_s}: the pickle holds a {type(obj).__name__}, expected a dict")
-    return obj
-
-
-def _check_shape(path, key, arr, expected):
-    """expected: tuple of ints or None (any size)."""
-    ok = arr.ndim == len(expected) and all(e is None or e == s for e, s in zip(expected, arr.shape))
-    if not ok:
-        exp = "(" + ", ".join("*" if e is None else str(e) for e in expected) + ")"
-        raise BodyModelFormatError(
-            f"{os.fspath(path)}: key {key!r} has shape {tuple(arr.shape)}, expected {exp}")
-
+# Loading (the file formats are read by body_model_io, in NumPy)
 
 def load_body_model(path, *, dtype=jnp.float32, kind: str | None = None) -> BodyModel:
-    """Load an SMPL-family model (.pkl as distributed, or .npz with the same keys).
-
-    Args:
-      path: SMPL / SMPL-H / MANO file (.pkl: latin1 pickle, chumpy arrays and scipy sparse
-        matrices are read without chumpy; .npz: plain arrays).
-      dtype: float dtype of the returned arrays.
-      kind: "smpl" or "mano"; inferred when None (MANO keys present -> "mano"; 24 joints with the
-        SMPL tree -> "smpl"; otherwise None).
-    Returns:
-      BodyModel with dense arrays; parents with the root normalised to -1.
-    Raises:
-      BodyModelFormatError (a ValueError) naming the file and the missing key / wrong shape.
-    """
-    raw = _read_raw(path)
-    p = os.fspath(path)
-    missing = [k for k in REQUIRED_KEYS if k not in raw]
-    if missing:
-        raise BodyModelFormatError(f"{p}: missing key(s) {missing} (found {sorted(map(str, raw))})")
-    a = {k: _to_ndarray(raw[k], p, k) for k in REQUIRED_KEYS}
-    _check_shape(p, "v_template", a["v_template"], (None, 3))
-    _check_shape(p, "kintree_table", a["kintree_table"], (2, None))
-    V, J = a["v_template"].shape[0], a["kintree_table"].shape[1]
-    _check_shape(p, "shapedirs", a["shapedirs"], (V, 3, None))
-    _check_shape(p, "posedirs", a["posedirs"], (V, 3, 9 * (J - 1)))
-    _check_shape(p, "J_regressor", a["J_regressor"], (J, V))
-    _check_shape(p, "weights", a["weights"], (V, J))
-    _check_shape(p, "f", a["f"], (None, 3))
-
-    parents = [int(x) for x in a["kintree_table"][0].astype(np.int64)]
-    parents = [-1 if x in _ROOT_SENTINELS else x for x in parents]
-    for j, q in enumerate(parents):
-        if not ((j == 0 and q == -1) or 0 <= q < j):
-            raise BodyModelFormatError(
-                f"{p}: kintree_table gives joint {j} the parent {q}; expected the root (joint 0, "
-                "parent -1) first and every parent before its child")
-    faces = a["f"]
-    if not np.issubdtype(faces.dtype, np.integer) or (faces.size and (faces.min() < 0 or faces.max() >= V)):
-        raise BodyModelFormatError(f"{p}: key 'f' must hold integer vertex indices in [0, {V})")
-
-    hands = {}
-    has_mano = [k for k in MANO_KEYS if k in raw]
-    if kind is None:
-        kind = "mano" if has_mano else ("smpl" if tuple(parents) == SMPL_PARENTS else None)
-    if kind == "mano":
-        for k in MANO_KEYS:
-            if k not in raw:
-                raise BodyModelFormatError(f"{p}: missing MANO key {k!r}")
-        hc = _to_ndarray(raw["hands_components"], p, "hands_components")
-        hm = _to_ndarray(raw["hands_mean"], p, "hands_mean")
-        n_hand = 3 * (J - 1)
-        _check_shape(p, "hands_components", hc, (None, n_hand))
-        if hc.shape[0] > n_hand:
-            raise BodyModelFormatError(f"{p}: key 'hands_components' has shape {hc.shape}, "
-                                       f"expected at most {n_hand} rows")
-        if hm.shape not in ((n_hand,), (1, n_hand)):
-            _check_shape(p, "hands_mean", hm, (n_hand,))
-        hands = dict(hands_components=jnp.asarray(hc, dtype), hands_mean=jnp.asarray(hm.reshape(-1), dtype))
-    elif kind not in ("smpl", None):
-        raise ValueError(f"load_body_model: kind must be 'smpl', 'mano' or None, got {kind!r}")
-
+    """Load an SMPL-family model (.pkl as distributed, or .npz with the same keys) as a BodyModel
+    of `dtype` jnp arrays; see `body_model_io.read_body_model` for the formats, the inference of
+    `kind` and the errors (BodyModelFormatError naming the file and the key / shape)."""
+    a = read_body_model(path, kind=kind)
+    hands = ({k: jnp.asarray(a[k], dtype) for k in MANO_KEYS} if a["kind"] == "mano" else {})
     return BodyModel(
         v_template=jnp.asarray(a["v_template"], dtype),
         shapedirs=jnp.asarray(a["shapedirs"], dtype),
         posedirs=jnp.asarray(a["posedirs"], dtype),
         J_regressor=jnp.asarray(a["J_regressor"], dtype),
         weights=jnp.asarray(a["weights"], dtype),
-        faces=jnp.asarray(faces.astype(np.int32)),
-        parents=tuple(parents),
-        kind=kind,
+        faces=jnp.asarray(a["faces"]),
+        parents=a["parents"],
+        kind=a["kind"],
         **hands,
     )
 

@@ -18,8 +18,8 @@ FLOORS = {
     "0 maths": ["np_rotations", "rotations", "kinematics", "skeleton"],
     "1 data side": ["motion", "bvh", "asf", "bvh_writer", "store", "sources", "sources.*",
                     "representations", "masking", "augment", "data", "synthetic_models",
-                    "body_model"],
-    "2 model": ["model", "bigru"],
+                    "body_model_io"],
+    "2 model": ["model", "bigru", "body_model"],
     "3 training": ["config", "configs", "configs.*", "workdir", "checkpoint", "parallel", "train"],
     "4 evaluation, export, sweeps": ["metrics", "baselines", "evaluate", "tasks", "reports",
                                      "refine", "streaming", "export", "numpy_forward", "official",
@@ -27,9 +27,8 @@ FLOORS = {
                                      "demo"],
     "5 CLI": ["cli"],
 }
-# Data-side modules allowed to run JAX, and why: body_model's LBS and rest joints are JAX (it is
-# imported by `prepare amass --body-model` only, lazily).
-JAX_ON_THE_DATA_SIDE = {"body_model"}
+# Data-side modules allowed to run JAX: none (SMPL/MANO files are read by body_model_io in NumPy).
+JAX_ON_THE_DATA_SIDE: set[str] = set()
 JAX_PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax", "chex")
 
 

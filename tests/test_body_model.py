@@ -15,6 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from posebert_jax import body_model as bm
+from posebert_jax import body_model_io as bmio
 from posebert_jax.skeleton import (MANO_KEYPOINT_NAMES, MANO_KEYPOINTS_TO_OPENPOSE, MANO_PARENTS,
                                    SMPL_JOINT_NAMES, SMPL_PARENTS)
 from posebert_jax.synthetic_models import write_synthetic_mano, write_synthetic_smpl
@@ -119,18 +120,18 @@ def test_load_mano(files, mano):
 
 def test_unpickler_maps_legacy_module_paths():
     import io
-    u = bm._BodyModelUnpickler(io.BytesIO(b""), encoding="latin1")
+    u = bmio._BodyModelUnpickler(io.BytesIO(b""), encoding="latin1")
     import scipy.sparse
     assert u.find_class("scipy.sparse.csc", "csc_matrix") is scipy.sparse.csc_matrix
     assert u.find_class("scipy.sparse.csr", "csr_matrix") is scipy.sparse.csr_matrix
     assert u.find_class("numpy.core.multiarray", "_reconstruct") is np._core.multiarray._reconstruct
-    assert u.find_class("chumpy.reordering", "Select") is bm._ChumpyStub
+    assert u.find_class("chumpy.reordering", "Select") is bmio._ChumpyStub
 
 
 def test_csr_and_dense_regressor_accepted(tmp_path, files):
     import scipy.sparse
     with open(files["mano_pkl"], "rb") as fh:
-        d = bm._BodyModelUnpickler(fh, encoding="latin1").load()
+        d = bmio._BodyModelUnpickler(fh, encoding="latin1").load()
     d["J_regressor"] = scipy.sparse.csr_matrix(d["J_regressor"])
     d["shapedirs"] = np.asarray(d["shapedirs"].state["x"])
     d["weights"] = d["weights"].state["x"]
@@ -191,21 +192,21 @@ def test_bad_files(tmp_path):
 
 def test_chumpy_expression_without_value_is_rejected(tmp_path, files):
     with open(files["mano_pkl"], "rb") as fh:
-        d = bm._BodyModelUnpickler(fh, encoding="latin1").load()
-    stub = bm._ChumpyStub()
+        d = bmio._BodyModelUnpickler(fh, encoding="latin1").load()
+    stub = bmio._ChumpyStub()
     stub.__setstate__({"a": 1})
     d["shapedirs"] = stub
     # Re-pickle with the stub recorded as a chumpy class.
     from posebert_jax import synthetic_models as sm
-    bm._ChumpyStub.__module__, old = "chumpy.ch", bm._ChumpyStub.__module__
-    bm._ChumpyStub.__qualname__, oldq = "Ch", bm._ChumpyStub.__qualname__
+    bmio._ChumpyStub.__module__, old = "chumpy.ch", bmio._ChumpyStub.__module__
+    bmio._ChumpyStub.__qualname__, oldq = "Ch", bmio._ChumpyStub.__qualname__
     try:
         with sm._fake_chumpy_module():
             import sys
-            sys.modules["chumpy.ch"].Ch = bm._ChumpyStub
+            sys.modules["chumpy.ch"].Ch = bmio._ChumpyStub
             data = pickle.dumps(d, protocol=2)
     finally:
-        bm._ChumpyStub.__module__, bm._ChumpyStub.__qualname__ = old, oldq
+        bmio._ChumpyStub.__module__, bmio._ChumpyStub.__qualname__ = old, oldq
     p = tmp_path / "expr.pkl"
     p.write_bytes(data)
     with pytest.raises(ValueError, match="shapedirs.*chumpy"):
@@ -356,3 +357,18 @@ def test_data_prep_cli(tmp_path, capsys):
     with pytest.raises(SystemExit):
         mod.main(["--help"])
     assert "--out" in capsys.readouterr().out
+
+
+def test_numpy_reader_and_rest_joints_match_the_jax_model(tmp_path):
+    """The data side reads body-model files without JAX (body_model_io); its rest joints equal
+    the JAX model's, with and without shape coefficients."""
+    path = tmp_path / "smpl.pkl"
+    write_synthetic_smpl(path)
+    arrays = bmio.read_body_model(path)
+    model = bm.load_body_model(path)
+    assert arrays["parents"] == model.parents and arrays["kind"] == model.kind == "smpl"
+    np.testing.assert_allclose(arrays["v_template"], np.asarray(model.v_template), rtol=1e-6)
+    betas = np.linspace(-1.0, 1.0, 10)
+    for b in (None, betas):
+        ref = np.asarray(bm.rest_joints(model, np.zeros(0) if b is None else b), np.float64)
+        np.testing.assert_allclose(bmio.rest_joints_np(arrays, b), ref, atol=1e-5)

@@ -86,10 +86,9 @@ def smpl_skeleton(body_model: str | os.PathLike | None = None) -> Skeleton:
     """
     if body_model is None:
         return Skeleton(SMPL_JOINT_NAMES, SMPL_PARENTS, SMPL_MEAN_OFFSETS, "m")
-    from posebert_jax.body_model import load_body_model, rest_joints
+    from posebert_jax.body_model_io import read_body_model, rest_joints_np
 
-    model = load_body_model(body_model)
-    joints = np.asarray(rest_joints(model, np.zeros((0,), np.float32)), np.float64)
+    joints = rest_joints_np(read_body_model(body_model))  # betas = 0
     J = joints.shape[0]
     if J == 24:
         pick = list(range(24))
