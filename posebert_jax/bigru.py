@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from posebert_jax.model import (FeedForward, PoseBERT, PoseBERTConfig, Regressor, _dropout,
+from posebert_jax.model import (FeedForward, PoseBERT, PoseBERTConfig, _dropout, init_pose_heads,
                                 _Keys, _linear, _norm, window_roughness)
 from posebert_jax.rotations import sixd_to_rotmat
 
@@ -110,22 +110,7 @@ class BiGRU(nnx.Module):
         self.mask_token = nnx.Param(jax.random.normal(rngs.params(), (cfg.dim,), jnp.float32))
         self.blocks = nnx.List([_GRUBlock(cfg, dtype=dtype, rngs=rngs) for _ in range(cfg.depth)])
 
-        def regressors(out_dim):
-            return nnx.List([Regressor(cfg.dim, out_dim, cfg.mlp_dim, cfg.dropout,
-                                       dtype=dtype, rngs=rngs)
-                             for _ in range(cfg.num_regressors)])
-
-        self.regressors = regressors(cfg.output_dim)
-        if cfg.start_filter:
-            k = cfg.start_filter
-            self.start_filter_logits = nnx.Param(jnp.where(jnp.arange(k) == k // 2, 4.5, 0.0)
-                                                 .astype(jnp.float32))
-            if cfg.start_filter_gate:
-                self.start_gate = nnx.Param(jnp.array([0.0, -2.0], jnp.float32))
-        if cfg.noise_conditioning:
-            self.noise_embed = _linear(1, cfg.dim, dtype=dtype, rngs=rngs)
-        if cfg.predict_translation:
-            self.transl_regressors = regressors(3)
+        init_pose_heads(self, cfg, dtype=dtype, rngs=rngs)
 
     def __call__(self, inputs, mask, *, dropout_key=None):
         cfg = self.cfg

@@ -451,6 +451,29 @@ class Regressor(nnx.Module):
         return y
 
 
+def init_pose_heads(module: nnx.Module, cfg: "PoseBERTConfig", *, dtype, rngs) -> None:
+    """Adds the parameters every sequence model here shares around its token mixer: the
+    regressor(s), the start filter and its gate, the noise embedding, the translation regressors
+    (PoseBERT's names, so the bi-GRU baseline has the same heads and the same parameter paths)."""
+
+    def regressors(out_dim):
+        return nnx.List([Regressor(cfg.dim, out_dim, cfg.mlp_dim, cfg.dropout,
+                                   dtype=dtype, rngs=rngs)
+                         for _ in range(cfg.num_regressors)])
+
+    module.regressors = regressors(cfg.output_dim)
+    if cfg.start_filter:
+        k = cfg.start_filter
+        module.start_filter_logits = nnx.Param(jnp.where(jnp.arange(k) == k // 2, 4.5, 0.0)
+                                               .astype(jnp.float32))
+        if cfg.start_filter_gate:
+            module.start_gate = nnx.Param(jnp.array([0.0, -2.0], jnp.float32))
+    if cfg.noise_conditioning:
+        module.noise_embed = _linear(1, cfg.dim, dtype=dtype, rngs=rngs)
+    if cfg.predict_translation:
+        module.transl_regressors = regressors(3)
+
+
 class PoseBERT(nnx.Module):
     """PoseBERT; see the module docstring. State: nnx.Param only (no RNG, no buffers).
 
@@ -477,22 +500,7 @@ class PoseBERT(nnx.Module):
                 jax.random.normal(rngs.params(), (1, cfg.max_len, cfg.dim), jnp.float32))
         self.blocks = nnx.List([Block(cfg, dtype=dtype, rngs=rngs) for _ in range(cfg.depth)])
 
-        def regressors(out_dim):
-            return nnx.List([Regressor(cfg.dim, out_dim, cfg.mlp_dim, cfg.dropout,
-                                       dtype=dtype, rngs=rngs)
-                             for _ in range(cfg.num_regressors)])
-
-        self.regressors = regressors(cfg.output_dim)
-        if cfg.start_filter:
-            k = cfg.start_filter
-            self.start_filter_logits = nnx.Param(jnp.where(jnp.arange(k) == k // 2, 4.5, 0.0)
-                                                 .astype(jnp.float32))
-            if cfg.start_filter_gate:
-                self.start_gate = nnx.Param(jnp.array([0.0, -2.0], jnp.float32))
-        if cfg.noise_conditioning:
-            self.noise_embed = _linear(1, cfg.dim, dtype=dtype, rngs=rngs)
-        if cfg.predict_translation:
-            self.transl_regressors = regressors(3)
+        init_pose_heads(self, cfg, dtype=dtype, rngs=rngs)
 
     # -- helpers --------------------------------------------------------------------------------
     def _check(self, inputs, mask):
