@@ -32,8 +32,8 @@ The pipeline (`refine_rotmats`), each step measured in benchmarks/refine_robustn
 from __future__ import annotations
 
 import dataclasses
+import io
 import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Callable
@@ -42,6 +42,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from posebert_jax import baselines
+from posebert_jax.workdir import atomic_write
 from posebert_jax.np_rotations import rotmat_to_sixd, sixd_to_rotmat, slerp_rotmat
 
 __all__ = ["RefineError", "RefineModel", "RefineOptions", "load_refine_model", "refine_rotmats",
@@ -467,15 +468,11 @@ def _refine_bvh(model, path, options) -> dict:
 
 # ------------------------------------------------------------------------------ the command
 def _atomic_write(out: Path, write_fn, suffix: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=suffix)
-    try:
-        with os.fdopen(fd, "wb" if suffix == ".npz" else "w") as f:
-            write_fn(f)
-        os.replace(tmp, out)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """write_fn(file object) into memory (binary for .npz, text for .bvh), then one atomic write."""
+    buf = io.BytesIO() if suffix == ".npz" else io.StringIO()
+    write_fn(buf)
+    data = buf.getvalue()
+    atomic_write(out, data if isinstance(data, bytes) else data.encode())
 
 
 def refine_file(model_spec, input_path, out_path, *, force: bool = False,

@@ -43,6 +43,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable
 
+from posebert_jax.workdir import atomic_write
+
 RESULT_FILE = "sweep_result.json"
 LOG_FILE = "sweep.log"
 _SAFE = re.compile(r"^[A-Za-z0-9._+\-]*$")
@@ -252,9 +254,7 @@ def score_workdir(workdir: str | Path, *, splits=("test",)) -> dict:
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write(path, text.encode())
 
 
 def run_point(config: str, overrides: list[str], workdir: str | Path, *, name: str = "",
