@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import tempfile
 import subprocess
 import sys
 import textwrap
@@ -76,9 +77,7 @@ def main(argv=None) -> int:
           f"{1 - mask.mean():.0%} of frames masked")
 
     # NumPy forward, alone, JAX unimportable
-    alone = out / "alone"
-    shutil.rmtree(alone, ignore_errors=True)
-    alone.mkdir()
+    alone = Path(tempfile.mkdtemp(prefix="numpy_forward_alone-", dir=out))  # fresh, never a user's folder
     shutil.copy(npf.__file__, alone / "numpy_forward.py")
     script = textwrap.dedent(f"""
         import sys, time
