@@ -24,12 +24,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import nnx
 
-from posebert_jax.model import (FeedForward, PoseBERT, PoseBERTConfig, _dropout, init_pose_heads,
-                                _Keys, _linear, _norm, window_roughness)
-from posebert_jax.rotations import sixd_to_rotmat
+from posebert_jax.model import (FeedForward, PoseBERT, PoseBERTConfig, _dropout, _Keys, _linear,
+                                _norm, init_pose_heads, pose_outputs, translation_start,
+                                window_roughness)
 
 __all__ = ["BiGRU", "BiGRULayer"]
 
@@ -131,10 +130,7 @@ class BiGRU(nnx.Module):
             x = x + self.noise_embed(((rough + 9.0) / 4.0)[:, None, None].astype(x.dtype))
         y = self._initial_pose(inputs, visible, rough)
         with_t = cfg.predict_translation
-        if with_t:
-            t0 = np.zeros(3, np.float32) if cfg.mean_transl is None else np.asarray(
-                cfg.mean_transl, np.float32)
-            yt = jnp.broadcast_to(jnp.asarray(t0), (B, T, 3))
+        yt = translation_start(cfg, B, T) if with_t else None
         layers, layers_t = [], []
         for l, block in enumerate(self.blocks):
             x = block(x, keys)
@@ -144,9 +140,4 @@ class BiGRU(nnx.Module):
             if with_t:
                 yt = self.transl_regressors[r](x, yt, cfg.regressor_iters, keys)
                 layers_t.append(yt)
-        out = {"sixd": y, "rotmats": sixd_to_rotmat(y.reshape(B, T, cfg.num_joints, 6)),
-               "layers": jnp.stack(layers)}
-        if with_t:
-            out["transl_params"] = yt
-            out["layers_transl"] = jnp.stack(layers_t)
-        return out
+        return pose_outputs(cfg, y, layers, yt, layers_t)

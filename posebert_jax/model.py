@@ -474,6 +474,23 @@ def init_pose_heads(module: nnx.Module, cfg: "PoseBERTConfig", *, dtype, rngs) -
         module.transl_regressors = regressors(3)
 
 
+def translation_start(cfg: "PoseBERTConfig", B: int, T: int):
+    """(B, T, 3) starting (x2d, y2d, nearness): the config's mean translation, else zeros."""
+    t0 = np.zeros(3, np.float32) if cfg.mean_transl is None else np.asarray(cfg.mean_transl, np.float32)
+    return jnp.broadcast_to(jnp.asarray(t0), (B, T, 3))
+
+
+def pose_outputs(cfg: "PoseBERTConfig", y, layers, yt=None, layers_t=()) -> dict:
+    """The output dict every sequence model here returns (see PoseBERT.__call__)."""
+    B, T = y.shape[:2]
+    out = {"sixd": y, "rotmats": sixd_to_rotmat(y.reshape(B, T, cfg.num_joints, 6)),
+           "layers": jnp.stack(layers)}
+    if yt is not None:
+        out["transl_params"] = yt
+        out["layers_transl"] = jnp.stack(layers_t)
+    return out
+
+
 class PoseBERT(nnx.Module):
     """PoseBERT; see the module docstring. State: nnx.Param only (no RNG, no buffers).
 
@@ -565,10 +582,7 @@ class PoseBERT(nnx.Module):
 
         y = self._initial_pose(inputs, visible, rough)
         with_t = cfg.predict_translation
-        if with_t:
-            t0 = np.zeros(3, np.float32) if cfg.mean_transl is None else np.asarray(
-                cfg.mean_transl, np.float32)
-            yt = jnp.broadcast_to(jnp.asarray(t0), (B, T, 3))
+        yt = translation_start(cfg, B, T) if with_t else None
         layers, layers_t = [], []
         for l, block in enumerate(self.blocks):
             x = block(x, visible, keys)
@@ -588,15 +602,7 @@ class PoseBERT(nnx.Module):
                     yt = self.transl_regressors[0](x, yt, 1, keys)
                     layers_t.append(yt)
 
-        out = {
-            "sixd": y,
-            "rotmats": sixd_to_rotmat(y.reshape(B, T, cfg.num_joints, 6)),
-            "layers": jnp.stack(layers),
-        }
-        if with_t:
-            out["transl_params"] = yt
-            out["layers_transl"] = jnp.stack(layers_t)
-        return out
+        return pose_outputs(cfg, y, layers, yt, layers_t)
 
 
 def build_model(cfg: PoseBERTConfig, rngs: nnx.Rngs) -> nnx.Module:
