@@ -59,22 +59,24 @@ def main():
         cfg = dataclasses.replace(base, arch=arch)
         graphdef, params = nnx.split(build_model(cfg, nnx.Rngs(0)))
 
-        def apply_fn(p, inputs, mask):
-            return nnx.merge(graphdef, p)(inputs, mask)
+        def apply_fn(p, inputs, mask, **kw):
+            return nnx.merge(graphdef, p)(inputs, mask, **kw)
         bare = jax.jit(lambda p, x, m: apply_fn(p, x, m)["rotmats"][0, -1])
         for T in args.windows:
             x = jnp.zeros((1, T, 6 * J))
             m = jnp.ones((1, T))
             jax.block_until_ready(bare(params, x, m))
-            for h in (0, args.horizon):
+            for h, sel in [(h, sel) for h in (0, args.horizon)
+                           for sel in ((False, True) if arch == "posebert" else (False,))]:
                 s = StreamingRefiner(apply_fn, params, window=T, input_dim=6 * J, num_joints=J,
-                                     horizon=h)
+                                     horizon=h, selects_frames=sel)
                 s.push(frames[0])  # compile
                 it = iter(range(10 ** 9))
                 (med, p90, lo), (b_med, _, b_lo) = _interleaved(
                     lambda: s.push(frames[next(it) % len(frames)]),
                     lambda: jax.device_get(bare(params, x, m)), args.pushes)
-                print(f"| {arch} | {T} | {h} | {med:.2f} / {p90:.2f} / {lo:.2f} | {b_med:.2f} / "
+                name = arch + (" (frames= fast path)" if sel else "")
+                print(f"| {name} | {T} | {h} | {med:.2f} / {p90:.2f} / {lo:.2f} | {b_med:.2f} / "
                       f"{b_lo:.2f} | {med / b_med:.2f} |", flush=True)
 
 

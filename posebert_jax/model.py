@@ -389,16 +389,19 @@ class Attention(nnx.Module):
         self.to_out = _linear(inner, dim, dtype=dtype, rngs=rngs)
         self.drop = nnx.Dropout(dropout)
 
-    def __call__(self, x, key_mask, key):
+    def __call__(self, x, key_mask, key, queries=None):
+        """queries: optional static frame indices; only those frames' outputs are computed."""
         B, T, _ = x.shape
         qkv = self.to_qkv(x).reshape(B, T, 3, self.num_heads, self.head_dim)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]                  # (B, T, H, Dh)
+        if queries is not None:
+            q = q[:, queries]                                              # (B, Q, H, Dh)
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)
         logits = logits * (self.head_dim ** -0.5)
         # Finite fill (not -inf): with every key masked the softmax is uniform, never NaN.
         logits = jnp.where(key_mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
         attn = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-        out = jnp.einsum("bhqk,bkhd->bqhd", attn, v).reshape(B, T, -1)
+        out = jnp.einsum("bhqk,bkhd->bqhd", attn, v).reshape(B, q.shape[1], -1)
         return _dropout(self.drop, self.to_out(out), key)
 
 
@@ -425,8 +428,10 @@ class Block(nnx.Module):
         self.ff_norm = _norm(cfg.dim, dtype=dtype, rngs=rngs)
         self.ff = FeedForward(cfg.dim, cfg.mlp_dim, cfg.dropout, dtype=dtype, rngs=rngs)
 
-    def __call__(self, x, key_mask, keys: _Keys):
-        x = x + self.attn(self.attn_norm(x), key_mask, keys())
+    def __call__(self, x, key_mask, keys: _Keys, queries=None):
+        """queries: optional static frame indices -> only those frames, (B, Q, D)."""
+        res = x if queries is None else x[:, queries]
+        x = res + self.attn(self.attn_norm(x), key_mask, keys(), queries)
         return x + self.ff(self.ff_norm(x), keys)
 
 
@@ -553,7 +558,10 @@ class PoseBERT(nnx.Module):
         return y
 
     # -- forward --------------------------------------------------------------------------------
-    def __call__(self, inputs, mask, *, dropout_key=None):
+    def __call__(self, inputs, mask, *, dropout_key=None, frames=None):
+        """frames: optional static tuple of frame indices: only those frames' outputs are
+        computed (the regressors on them alone, the last block's queries on them alone), e.g.
+        the newest frame of a streaming window; outputs then have Q = len(frames) in place of T."""
         cfg = self.cfg
         inputs = jnp.asarray(inputs, jnp.float32)
         mask = jnp.asarray(mask)
@@ -581,18 +589,23 @@ class PoseBERT(nnx.Module):
             x = x + self.noise_embed(((rough + 9.0) / 4.0)[:, None, None].astype(x.dtype))
 
         y = self._initial_pose(inputs, visible, rough)
+        idx = None if frames is None else np.asarray(frames, np.int32)
+        if idx is not None:
+            y = y[:, idx]
         with_t = cfg.predict_translation
-        yt = translation_start(cfg, B, T) if with_t else None
+        yt = translation_start(cfg, B, T if idx is None else len(idx)) if with_t else None
         layers, layers_t = [], []
+        last = len(self.blocks) - 1
         for l, block in enumerate(self.blocks):
-            x = block(x, visible, keys)
+            x = block(x, visible, keys, idx if l == last else None)
             if cfg.regressor_at_end:
                 continue
             r = 0 if cfg.share_regressor else l
-            y = self.regressors[r](x, y, cfg.regressor_iters, keys)
+            xr = x if idx is None or l == last else x[:, idx]
+            y = self.regressors[r](xr, y, cfg.regressor_iters, keys)
             layers.append(y)
             if with_t:
-                yt = self.transl_regressors[r](x, yt, cfg.regressor_iters, keys)
+                yt = self.transl_regressors[r](xr, yt, cfg.regressor_iters, keys)
                 layers_t.append(yt)
         if cfg.regressor_at_end:
             for _ in range(cfg.regressor_iters):

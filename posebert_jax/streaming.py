@@ -6,7 +6,8 @@
 
 The last observed T - h frames sit in a ring buffer (static shapes: (T, D) inputs, (T,) mask,
 a write index); each push writes one slot and runs one jitted step that reads the buffer in
-time order, appends h mask tokens and applies the model once. `current` is the model's output
+time order, appends h mask tokens and applies the model once (PoseBERT computes only the two
+frames it returns: see `selects_frames`). `current` is the model's output
 for the newest frame, `future` its output h frames later -- exactly the offline model on that
 window (``predict(window (1, T, D), mask)[0, T-1-h]`` and ``[0, T-1]``). Until T - h frames have
 arrived the older slots are masked, as offline padding is. Compiled once, at the first push.
@@ -27,10 +28,14 @@ class StreamingRefiner:
 
     apply_fn(params, inputs (1, T, D), mask (1, T)) -> {"rotmats" (1, T, J, 3, 3), ...}: a pure
     model application (e.g. `nnx.merge(graphdef, params)(inputs, mask)`).
+    selects_frames: apply_fn also takes `frames=` (a static tuple of frame indices) and returns
+    only those frames, (1, len(frames), J, 3, 3) -- PoseBERT's `frames` argument, which skips
+    the regressors and the last block's queries on every other frame (the streaming fast path).
     """
 
     def __init__(self, apply_fn: Callable, params, *, window: int, input_dim: int,
-                 num_joints: int, horizon: int = 0, rotation_input: bool = True):
+                 num_joints: int, horizon: int = 0, rotation_input: bool = True,
+                 selects_frames: bool = False):
         if not 0 <= horizon < window:
             raise ValueError(f"StreamingRefiner: horizon must be in [0, window), got {horizon} "
                              f"for window {window}")
@@ -49,8 +54,11 @@ class StreamingRefiner:
             order = (pos + 1 + jnp.arange(n_obs)) % n_obs        # oldest .. newest
             inputs = jnp.concatenate([buf[order], jnp.zeros((h, x.shape[0]), x.dtype)])
             mask = jnp.concatenate([vis[order], jnp.zeros((h,), bool)])
-            out = apply_fn(params, inputs[None], mask[None].astype(jnp.float32))
-            R = out["rotmats"][0]
+            args = (params, inputs[None], mask[None].astype(jnp.float32))
+            if selects_frames:   # only the two frames we return are computed
+                R = apply_fn(*args, frames=(T - 1 - h, T - 1))["rotmats"][0]
+                return (buf, vis, pos + 1), R[0], R[1]
+            R = apply_fn(*args)["rotmats"][0]
             return (buf, vis, pos + 1), R[T - 1 - h], R[T - 1]
 
         self._step = jax.jit(step, donate_argnums=(1,))
@@ -59,13 +67,14 @@ class StreamingRefiner:
     @classmethod
     def from_trainer(cls, trainer, params, *, window: int | None = None, horizon: int = 0):
         """From a `train.Trainer` (or `load_trained`'s) and its params; window = the config's."""
-        def apply_fn(p, inputs, mask):
-            return trainer.model(p)(inputs, mask)   # nnx.merge of the graph and p, traced
+        def apply_fn(p, inputs, mask, **kw):
+            return trainer.model(p)(inputs, mask, **kw)   # nnx.merge of the graph and p, traced
 
         cfg = trainer.cfg
         return cls(apply_fn, params, window=window or cfg.data.window,
                    input_dim=trainer.model_cfg.input_dim, num_joints=trainer.model_cfg.num_joints,
-                   horizon=horizon, rotation_input=cfg.data.representation == "rotations")
+                   horizon=horizon, rotation_input=cfg.data.representation == "rotations",
+                   selects_frames=trainer.model_cfg.arch == "posebert")
 
     def reset(self) -> None:
         """Forget every frame (a new sequence)."""

@@ -451,6 +451,28 @@ def test_variants_run(kw):
         assert long["sixd"].shape == (1, 80, 24)
 
 
+@pytest.mark.parametrize("kw", [dict(), dict(regressor_at_end=True, regressor_iters=2),
+                                dict(share_regressor=False, regressor_iters=2),
+                                dict(predict_translation=True),
+                                dict(init_from="input", init_fill="linear", start_filter=3,
+                                     start_filter_gate=True, noise_conditioning=True)])
+@pytest.mark.parametrize("frames", [(T - 1,), (2, T - 1), (0, 3, 5)])
+def test_frames_argument_equals_full_outputs_at_those_frames(kw, frames):
+    """frames=... computes only some frames (the streaming fast path); each output equals the
+    full forward's at the same frames, masked frames (2, 3 of sequence 0) included."""
+    cfg = tiny(**kw)
+    model = make(cfg)
+    x, m = rand_inputs(cfg)
+    full = jax.jit(lambda x, m: model(x, m))(x, m)
+    part = jax.jit(lambda x, m: model(x, m, frames=frames))(x, m)
+    idx = np.asarray(frames)
+    assert set(part) == set(full)
+    for k in full:
+        ref = np.asarray(full[k])[:, :, idx] if k.startswith("layers") else np.asarray(full[k])[:, idx]
+        assert part[k].shape == ref.shape, k
+        np.testing.assert_allclose(np.asarray(part[k]), ref, atol=2e-5, err_msg=k)
+
+
 def test_sine_encoding_formula():
     pe = sine_positional_encoding(10, 8)
     for pos in (0, 3, 9):

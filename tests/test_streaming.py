@@ -17,8 +17,8 @@ def _model(arch):
                          init_fill="linear", arch=arch)
     graphdef, params = nnx.split(build_model(cfg, nnx.Rngs(0)))
 
-    def apply_fn(p, inputs, mask):
-        return nnx.merge(graphdef, p)(inputs, mask)
+    def apply_fn(p, inputs, mask, **kw):
+        return nnx.merge(graphdef, p)(inputs, mask, **kw)
     return apply_fn, params
 
 
@@ -29,11 +29,13 @@ def _rotations(n, seed=0):
     return Rotation.from_rotvec(rv.reshape(-1, 3)).as_matrix().reshape(n, J, 3, 3).astype(np.float32)
 
 
-@pytest.mark.parametrize("arch,horizon", [("posebert", 0), ("posebert", 3), ("bigru", 2)])
-def test_stream_equals_offline_windows(arch, horizon):
+@pytest.mark.parametrize("arch,horizon,selects", [("posebert", 0, False), ("posebert", 3, False),
+                                                  ("posebert", 0, True), ("posebert", 3, True),
+                                                  ("bigru", 2, False)])
+def test_stream_equals_offline_windows(arch, horizon, selects):
     apply_fn, params = _model(arch)
     stream = StreamingRefiner(apply_fn, params, window=T, input_dim=6 * J, num_joints=J,
-                              horizon=horizon)
+                              horizon=horizon, selects_frames=selects)
     n = 20
     R = _rotations(n)
     missing = {4, 5, 11, 17}
