@@ -2,6 +2,7 @@
 
     posebert-jax bench [--quick] [--json out.json] [--presets smpl lafan]
                        [--sizes B32xT16 B128xT16 B32xT64] [--precisions fp32 bf16] [--no-torch]
+                       [--threads 1] [--nnx-layers]
 
 For every preset x size x precision: the full train step (forward, loss, backward, clipping,
 Adam) of ours (jitted, donated) and of `torch_twin.TorchTrainStep` (eager, fused Adam; bf16 =
@@ -9,7 +10,12 @@ CPU autocast), alternating step by step after warm-up, on the same random batch.
 median and interquartile spread of wall ms/step, the median CPU ms/step (process time: steadier
 on a shared machine), sequences/s, the compile time, achieved GFLOP/s from an analytic FLOP
 count (`train_step_flops`, checked against XLA's cost analysis) and that as a fraction of a
-matmul peak measured in the same run (jitted 4096x4096 fp32 / bf16 matmul, and torch's).
+matmul peak measured in the same run, right before each case (the best of jitted n x n x n
+fp32 / bf16 matmuls over `--peak-n` sizes, and torch's), so that a case and its peak see the
+same machine load. `--nnx-layers` also times our step built on plain nnx.Linear / nnx.Dropout
+(the code before `layers.py`), alternating with the others: what that module buys, in one run.
+One core, fair to both: `taskset -c N posebert-jax bench --threads 1` (XLA sizes its thread pool
+by the CPU affinity; `--threads` sets torch's).
 bf16 runs only where the hardware has bf16 matmul units (CPU flags amx_bf16 / avx512_bf16, or
 an accelerator); elsewhere its records say "skipped". Also: the data pipeline's windows/s
 against what the step consumes, and forward-kinematics throughput.
@@ -18,6 +24,7 @@ The machine is shared: compare ratios measured in one run, not absolute numbers 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -80,6 +87,7 @@ def machine_info() -> dict:
 
 def _median_time(fn, reps):
     fn()
+    fn()
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
@@ -88,21 +96,62 @@ def _median_time(fn, reps):
     return float(np.median(ts))
 
 
-def jax_matmul_peak(n: int = 4096, dtype: str = "float32", reps: int = 5) -> float:
-    """GFLOP/s of a jitted n x n x n matmul (f32 accumulation)."""
+def jax_matmul_peak(n=(1024, 2048), dtype: str = "float32", reps: int = 5) -> float:
+    """GFLOP/s of a jitted n x n x n matmul (f32 accumulation), the best over the sizes n."""
     import jax
     import jax.numpy as jnp
-    a = jnp.ones((n, n), dtype)
-    b = jnp.ones((n, n), dtype)
-    f = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
-    return 2 * n ** 3 / _median_time(lambda: f(a, b).block_until_ready(), reps) / 1e9
+    best = 0.0
+    for size in np.atleast_1d(n):
+        size = int(size)
+        a = jnp.ones((size, size), dtype)
+        b = jnp.ones((size, size), dtype)
+        f = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
+        best = max(best, 2 * size ** 3 / _median_time(lambda: f(a, b).block_until_ready(),
+                                                      reps) / 1e9)
+    return best
 
 
-def torch_matmul_peak(n: int = 4096, dtype: str = "float32", reps: int = 5) -> float:
+def torch_matmul_peak(n=(1024, 2048), dtype: str = "float32", reps: int = 5) -> float:
     import torch
     dt = getattr(torch, dtype)
-    a, b = torch.ones(n, n, dtype=dt), torch.ones(n, n, dtype=dt)
-    return 2 * n ** 3 / _median_time(lambda: a @ b, reps) / 1e9
+    best = 0.0
+    for size in np.atleast_1d(n):
+        a, b = torch.ones(int(size), int(size), dtype=dt), torch.ones(int(size), int(size), dtype=dt)
+        best = max(best, 2 * int(size) ** 3 / _median_time(lambda: a @ b, reps) / 1e9)
+    return best
+
+
+def measure_peaks(n, *, bf16: bool, with_torch: bool) -> dict:
+    """{jax_fp32, torch_fp32[, jax_bf16, torch_bf16]} matmul GFLOP/s, measured now."""
+    peaks = {"jax_fp32": jax_matmul_peak(n)}
+    if with_torch:
+        peaks["torch_fp32"] = torch_matmul_peak(n)
+    if bf16:
+        peaks["jax_bf16"] = jax_matmul_peak(n, "bfloat16")
+        if with_torch:
+            peaks["torch_bf16"] = torch_matmul_peak(n, "bfloat16")
+    return {k: round(v, 1) for k, v in peaks.items()}
+
+
+@contextlib.contextmanager
+def nnx_layers():
+    """Models built (and traced) inside use plain nnx.Linear and nnx.Dropout, as before
+    `layers.py` (same parameters, same dropout masks): the `--nnx-layers` baseline."""
+    from flax import nnx
+
+    from posebert_jax import bigru, model
+    saved = model._linear, model._dropout, bigru._linear
+
+    def linear(n_in, n_out, *, dtype, rngs, **kw):
+        import jax.numpy as jnp
+        return nnx.Linear(n_in, n_out, dtype=dtype, param_dtype=jnp.float32, rngs=rngs, **kw)
+
+    model._linear = bigru._linear = linear
+    model._dropout = lambda layer, x, key: layer(x, deterministic=key is None, rngs=key)
+    try:
+        yield
+    finally:
+        model._linear, model._dropout, bigru._linear = saved
 
 
 # ----------------------------------------------------------------------------- FLOPs
@@ -180,9 +229,22 @@ def bench_config(preset: str, T: int, precision: str):
 
 
 # ----------------------------------------------------------------------------- one case
-def bench_case(preset: str, size: str, precision: str, *, steps: int, warmup: int,
-               peaks: dict, with_torch: bool = True, threads: int | None = None) -> dict:
+def _jax_stepper(trainer, batch):
+    """A closure running trainer.train_step on its own (donated) state."""
     import jax
+    import jax.numpy as jnp
+    state = trainer.init_state()
+    carry = [state.params, state.opt_state]
+
+    def step(i):
+        carry[0], carry[1], _ = trainer.train_step(carry[0], carry[1], batch, jnp.asarray(i))
+        jax.block_until_ready(carry[0])
+    return step
+
+
+def bench_case(preset: str, size: str, precision: str, *, steps: int, warmup: int,
+               peaks: dict, with_torch: bool = True, threads: int | None = None,
+               with_nnx: bool = False) -> dict:
     import jax.numpy as jnp
 
     from posebert_jax.train import Trainer
@@ -190,7 +252,8 @@ def bench_case(preset: str, size: str, precision: str, *, steps: int, warmup: in
     cfg = bench_config(preset, T, precision)
     m = cfg.model
     sk = chain_skeleton(m.num_joints)
-    rec = {"preset": preset, "size": size, "precision": precision, "batch": B, "window": T}
+    rec = {"preset": preset, "size": size, "precision": precision, "batch": B, "window": T,
+           "peaks_gflops": dict(peaks)}
     trainer = Trainer(cfg, m, sk)
     state = trainer.init_state()
     batch_np = random_batch(m, B, T)
@@ -202,40 +265,35 @@ def bench_case(preset: str, size: str, precision: str, *, steps: int, warmup: in
     rec["analytic_gflop"] = train_step_flops(m, B, T) / 1e9
     xf = xla_flops(compiled)
     rec["xla_gflop"] = None if xf is None else xf / 1e9
-    del compiled
-    params, opt = state.params, state.opt_state
+    del compiled, state
+    runners = {"jax": _jax_stepper(trainer, batch)}
+    if with_nnx:
+        with nnx_layers():  # built and traced (first warm-up step) on the nnx layers
+            runners["jax_nnx"] = _jax_stepper(Trainer(cfg, m, sk), batch)
+            runners["jax_nnx"](0)
 
-    def jax_step(i):
-        nonlocal params, opt
-        params, opt, met = trainer.train_step(params, opt, batch, jnp.asarray(i))
-        jax.block_until_ready(params)
-
-    tstep = None
     if with_torch:
         import torch
 
         from posebert_jax.torch_twin import TorchTrainStep
-        tstep = TorchTrainStep(cfg, m, sk, precision=precision, params=state.params,
+        tstep = TorchTrainStep(cfg, m, sk, precision=precision, params=trainer.init_params,
                                threads=threads)
         tbatch = {k: torch.from_numpy(v) for k, v in batch_np.items()}
+        runners["torch"] = lambda i: float(tstep.step(tbatch))
     for i in range(warmup):
-        jax_step(i)
-        if tstep is not None:
-            tstep.step(tbatch)
-    times = {"jax": [], "torch": []}
-    cpu = {"jax": [], "torch": []}
-    for i in range(steps):  # alternating: both see the same machine load
-        for name in (("jax", "torch") if i % 2 == 0 else ("torch", "jax")):
-            if name == "torch" and tstep is None:
-                continue
+        for run_ in runners.values():
+            run_(i)
+    names = list(runners)
+    times = {name: [] for name in names}
+    cpu = {name: [] for name in names}
+    for i in range(steps):  # alternating, order reversed every step: all see the same load
+        for name in (names if i % 2 == 0 else names[::-1]):
             w0, c0 = time.perf_counter(), time.process_time()
-            jax_step(warmup + i) if name == "jax" else float(tstep.step(tbatch))
+            runners[name](warmup + i)
             times[name].append(time.perf_counter() - w0)
             cpu[name].append(time.process_time() - c0)
     peak_key = "jax_bf16" if precision == "bf16" else "jax_fp32"
-    for name in ("jax", "torch"):
-        if not times[name]:
-            continue
+    for name in names:
         ms = 1000 * np.asarray(times[name])
         q1, med, q3 = np.percentile(ms, [25, 50, 75])
         rec[f"{name}_ms_median"] = round(float(med), 2)
@@ -243,10 +301,13 @@ def bench_case(preset: str, size: str, precision: str, *, steps: int, warmup: in
         rec[f"{name}_cpu_ms_median"] = round(1000 * float(np.median(cpu[name])), 2)
         rec[f"{name}_seq_per_s"] = round(B / (med / 1000), 1)
         rec[f"{name}_gflops"] = round(rec["analytic_gflop"] / (med / 1000), 1)
-        pk = peaks.get(peak_key if name == "jax" else peak_key.replace("jax", "torch"))
+        pk = peaks.get(peak_key.replace("jax", "torch") if name == "torch" else peak_key)
         rec[f"{name}_fraction_of_peak"] = round(rec[f"{name}_gflops"] / pk, 3) if pk else None
-    if times["torch"]:
+    if "torch" in times:
         rec["speedup_vs_torch"] = round(rec["torch_ms_median"] / rec["jax_ms_median"], 3)
+        rec["speedup_vs_torch_cpu"] = round(rec["torch_cpu_ms_median"] / rec["jax_cpu_ms_median"], 3)
+    if "jax_nnx" in times:
+        rec["speedup_vs_nnx_layers"] = round(rec["jax_nnx_ms_median"] / rec["jax_ms_median"], 3)
     rec["analytic_gflop"] = round(rec["analytic_gflop"], 3)
     rec["xla_gflop"] = None if xf is None else round(rec["xla_gflop"], 3)
     return rec
@@ -304,21 +365,29 @@ def bench_fk(J: int = 22, frames: int = 32 * 16, reps: int = 20) -> float:
 
 
 # ----------------------------------------------------------------------------- table
-def format_table(records: list[dict], machine: dict, peaks: dict) -> str:
+def format_table(records: list[dict], machine: dict) -> str:
+    n = "/".join(str(v) for v in machine.get("matmul_peak_n", []))
     lines = [f"machine: {machine['cpu']}, {machine['cores']} cores, bf16 hardware: "
              f"{machine['bf16_hardware'] or 'none'}, jax {machine['jax']} on {machine['platform']}"
-             f" (1-min load {machine.get('load_avg_1min')})",
-             "matmul peak (4096^3, GFLOP/s): " + ", ".join(
-                 f"{k} {v:.0f}" for k, v in peaks.items() if v),
+             f" (1-min load {machine.get('load_avg_1min')}), torch threads "
+             f"{machine.get('torch_threads') or 'default'}, {machine.get('wall_s')} s in all",
+             f"matmul peak (best of n^3, n = {n}; GFLOP/s) measured before each case: "
+             "jax fp32 / torch fp32 [/ jax bf16 / torch bf16]",
              "",
-             "| preset | size | prec | jax ms (IQR) | torch ms (IQR) | speedup | jax cpu-ms | "
-             "torch cpu-ms | jax seq/s | GFLOP/step (XLA) | jax GFLOP/s | of peak | compile s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| preset | size | prec | jax ms (IQR) | torch ms (IQR) | speedup (cpu) | jax cpu-ms |"
+             " torch cpu-ms | jax seq/s | GFLOP/step (XLA) | jax GFLOP/s | of peak | torch of"
+             " peak | peaks | nnx-layers ms (ours vs it) | compile s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in records:
         if r.get("skipped"):
             lines.append(f"| {r['preset']} | {r['size']} | {r['precision']} | skipped: "
-                         f"{r['skipped']} |||||||||")
+                         f"{r['skipped']} ||||||||||||")
             continue
+        pk = r.get("peaks_gflops", {})
+        pks = " / ".join(f"{pk[k]:.0f}" for k in ("jax_fp32", "torch_fp32", "jax_bf16",
+                                                     "torch_bf16") if k in pk)
+        nnx_ms = (f"{r['jax_nnx_ms_median']:.1f} ({r['speedup_vs_nnx_layers']})"
+                  if "jax_nnx_ms_median" in r else "-")
 
         def ms(name):
             if f"{name}_ms_median" not in r:
@@ -327,10 +396,11 @@ def format_table(records: list[dict], machine: dict, peaks: dict) -> str:
             return f"{r[f'{name}_ms_median']:.1f} ({q[0]:.0f}-{q[1]:.0f})"
         lines.append(
             f"| {r['preset']} | {r['size']} | {r['precision']} | {ms('jax')} | {ms('torch')} | "
-            f"{r.get('speedup_vs_torch', '-')} | {r['jax_cpu_ms_median']:.0f} | "
-            f"{r.get('torch_cpu_ms_median', '-')} | {r['jax_seq_per_s']:.0f} | "
-            f"{r['analytic_gflop']:.2f} ({r['xla_gflop']:.2f}) | {r['jax_gflops']:.0f} | "
-            f"{r['jax_fraction_of_peak']} | {r['jax_compile_s']} |")
+            f"{r.get('speedup_vs_torch', '-')} ({r.get('speedup_vs_torch_cpu', '-')}) | "
+            f"{r['jax_cpu_ms_median']:.0f} | {r.get('torch_cpu_ms_median', '-')} | "
+            f"{r['jax_seq_per_s']:.0f} | {r['analytic_gflop']:.2f} ({r['xla_gflop']:.2f}) | "
+            f"{r['jax_gflops']:.0f} | {r['jax_fraction_of_peak']} | "
+            f"{r.get('torch_fraction_of_peak', '-')} | {pks} | {nnx_ms} | {r['jax_compile_s']} |")
     return "\n".join(lines)
 
 
@@ -351,15 +421,13 @@ def run(args) -> int:
         import torch
         torch.set_num_threads(args.threads)
     machine = machine_info()
+    machine["torch_threads"] = args.threads or None
     hw = machine["bf16_hardware"]
-    peaks = {"jax_fp32": jax_matmul_peak(args.peak_n)}
-    if with_torch:
-        peaks["torch_fp32"] = torch_matmul_peak(args.peak_n)
-    if hw and "bf16" in args.precisions:
-        peaks["jax_bf16"] = jax_matmul_peak(args.peak_n, "bfloat16")
-        if with_torch:
-            peaks["torch_bf16"] = torch_matmul_peak(args.peak_n, "bfloat16")
-    machine["matmul_peak_gflops"] = {k: round(v, 1) for k, v in peaks.items()}
+    want_bf16 = bool(hw) and "bf16" in args.precisions
+    t_start = time.perf_counter()
+    peaks = measure_peaks(args.peak_n, bf16=want_bf16, with_torch=with_torch)
+    machine["matmul_peak_gflops"] = peaks  # at the start; each record has its own
+    machine["matmul_peak_n"] = list(args.peak_n)
     print(f"machine: {machine}")
     records = []
     cases = [(p, s, q) for p in args.presets for s in args.sizes for q in args.precisions]
@@ -370,8 +438,9 @@ def run(args) -> int:
                             "skipped": "no bf16 matmul hardware (no amx_bf16 / avx512_bf16 "
                                        "CPU flag, no accelerator)"})
             continue
+        peaks = measure_peaks(args.peak_n, bf16=want_bf16, with_torch=with_torch)
         r = bench_case(preset, size, prec, steps=steps, warmup=warmup, peaks=peaks,
-                       with_torch=with_torch, threads=args.threads)
+                       with_torch=with_torch, threads=args.threads, with_nnx=args.nnx_layers)
         records.append(r)
         tqdm.write(json.dumps(r))
     extras = {}
@@ -386,7 +455,8 @@ def run(args) -> int:
         from posebert_jax.configs import model_preset
         extras["fk_frames_per_s"] = {p: round(bench_fk(model_preset(p).num_joints), 1)
                                      for p in args.presets}
-    table = format_table(records, machine, peaks)
+    machine["wall_s"] = round(time.perf_counter() - t_start, 1)
+    table = format_table(records, machine)
     print("\n" + table)
     if extras:
         print("\n" + json.dumps(extras))
@@ -406,8 +476,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=PRECISIONS)
     p.add_argument("--steps", type=int, default=0, help="timed steps per side (default 20, quick 6)")
     p.add_argument("--warmup", type=int, default=0, help="untimed steps first (default 3, quick 2)")
-    p.add_argument("--peak-n", type=int, default=4096, help="matmul size of the peak measurement")
-    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch's default)")
+    p.add_argument("--peak-n", type=int, nargs="+", default=[1024, 2048],
+                   help="matmul sizes of the peak measurement (the best counts)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch intra-op threads (0 = torch's default); XLA follows the CPU "
+                        "affinity, so pin with taskset for one core")
+    p.add_argument("--nnx-layers", action="store_true",
+                   help="also time our step on plain nnx.Linear / nnx.Dropout (before layers.py)")
     p.add_argument("--no-torch", action="store_true", help="time ours only")
     p.add_argument("--no-extras", action="store_true", help="skip the data-pipeline and FK numbers")
     p.add_argument("--no-progress", action="store_true")

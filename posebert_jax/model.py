@@ -73,6 +73,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from posebert_jax import layers as _layers
 from posebert_jax.representations import DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE
 from posebert_jax.rotations import sixd_to_rotmat
 
@@ -361,10 +362,9 @@ class _Keys:
 
 
 def _dropout(layer: nnx.Dropout, x, key):
-    # Keys are passed at call time; the layers themselves hold no RNG state. (An integer-threshold
-    # mask on "unsafe_rbg" bits measured no faster here -- 1.025x, within noise -- and its bits
-    # change under vmap and sharding, so the threefry-keyed nnx.Dropout stays.)
-    return layer(x, deterministic=key is None, rngs=key)
+    # Keys are passed at call time; the layers themselves hold no RNG state. layers.dropout draws
+    # nnx.Dropout's very masks (the same threefry bits) from an unrolled hash XLA:CPU fuses.
+    return _layers.dropout(layer, x, key)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -372,7 +372,8 @@ def _dropout(layer: nnx.Dropout, x, key):
 # ----------------------------------------------------------------------------------------------
 
 def _linear(n_in, n_out, *, dtype, rngs, **kw):
-    return nnx.Linear(n_in, n_out, dtype=dtype, param_dtype=jnp.float32, rngs=rngs, **kw)
+    # nnx.Linear's parameters; f32 accumulation and a row-major backward (see layers.py)
+    return _layers.Linear(n_in, n_out, dtype=dtype, param_dtype=jnp.float32, rngs=rngs, **kw)
 
 
 def _norm(n, *, dtype, rngs):

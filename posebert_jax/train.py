@@ -112,16 +112,18 @@ def bf16_hardware() -> str | None:
 @functools.lru_cache(maxsize=None)
 def bf16_is_faster(m: int, k: int, n: int, reps: int = 5) -> bool:
     """Probe: is the forward + backward of a (m, k) -> GELU(n) -> (m, k) MLP faster with bf16
-    matmuls (f32 weights and loss) than in fp32? The backward's weight-gradient matmuls matter:
-    on XLA:CPU with AMX a forward-only bf16 matmul is several times faster, while the whole
-    train step was slower in bf16 (the SPEED note). Min of `reps` timings; cached per shape."""
+    matmuls (f32 weights and loss) than in fp32? The backward's weight-gradient matmuls matter
+    (with autodiff's layout XLA:CPU ran them as f32 Eigen dots and the bf16 step was slower than
+    fp32), so the probe uses the model's own `layers.dense`. Min of `reps` timings; cached."""
+    from posebert_jax.layers import dense
+
     def best(dtype):
         x = jnp.ones((m, k), jnp.float32)
         w1, w2 = jnp.full((k, n), 0.01, jnp.float32), jnp.full((n, k), 0.01, jnp.float32)
 
         def loss(w1, w2):
-            h = jax.nn.gelu(jnp.dot(x.astype(dtype), w1.astype(dtype)), approximate=False)
-            return jnp.sum(jnp.dot(h, w2.astype(dtype)).astype(jnp.float32) ** 2)
+            h = jax.nn.gelu(dense(x.astype(dtype), w1, None, jnp.dtype(dtype)), approximate=False)
+            return jnp.sum(dense(h, w2, None, jnp.dtype(dtype)).astype(jnp.float32) ** 2)
 
         f = jax.jit(jax.grad(loss, argnums=(0, 1)))
         jax.block_until_ready(f(w1, w2))

@@ -19,7 +19,7 @@ FLOORS = {
     "1 data side": ["motion", "bvh", "asf", "bvh_writer", "store", "sources", "sources.*",
                     "representations", "masking", "augment", "data", "synthetic_models",
                     "body_model_io"],
-    "2 model": ["model", "bigru", "body_model"],
+    "2 model": ["layers", "model", "bigru", "body_model"],
     "3 training": ["config", "configs", "configs.*", "workdir", "checkpoint", "parallel", "train"],
     "4 evaluation, export, sweeps": ["metrics", "baselines", "evaluate", "tasks", "reports",
                                      "refine", "streaming", "export", "numpy_forward", "official",

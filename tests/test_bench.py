@@ -26,6 +26,9 @@ VARIANTS = {
                                              pos_encoding="sine", share_regressor=False,
                                              regressor_iters=2),
     "regressor_at_end": dict(regressor_at_end=True, regressor_iters=2),
+    "input_linear_filter_gate_noise_visible_gate": dict(
+        init_from="input", init_fill="linear", start_filter=3, start_filter_gate=True,
+        noise_conditioning=True, visible_gate=True),
 }
 
 
@@ -88,10 +91,12 @@ def test_twin_train_step_matches_ours_without_dropout():
 @pytest.mark.parametrize("preset,B,T", [("tiny", 4, 16), ("lafan", 8, 16)])
 def test_flop_count_agrees_with_xla(preset, B, T):
     """The analytic count is matmul FLOPs; XLA adds the elementwise work, a few percent at
-    these sizes (more at the tiny preset's narrow layers)."""
+    these sizes (more at the tiny preset's narrow layers). Without dropout: XLA counts the
+    ~100 integer ops per element of the dropout's Threefry hash as FLOPs too."""
     from posebert_jax.config import load_config
     from posebert_jax.train import Trainer
     cfg = load_config(preset)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dropout=0.0))
     tr = Trainer(cfg, cfg.model, bench.chain_skeleton(cfg.model.num_joints))
     st = tr.init_state()
     b = {k: jnp.asarray(v) for k, v in bench.random_batch(cfg.model, B, T).items()}
@@ -114,8 +119,8 @@ def test_flop_count_by_hand():
 def test_tiny_bench_run_writes_the_json_schema(tmp_path):
     out = tmp_path / "out.json"
     rc = bench.main(["--presets", "tiny", "--sizes", "B4xT8", "--precisions", "fp32", "bf16",
-                     "--steps", "2", "--warmup", "1", "--peak-n", "256", "--json", str(out),
-                     "--no-progress"])
+                     "--steps", "2", "--warmup", "1", "--peak-n", "128", "256", "--json", str(out),
+                     "--no-progress", "--nnx-layers", "--threads", "1"])
     assert rc == 0
     doc = json.loads(out.read_text())
     assert {"cpu", "cores", "matmul_peak_gflops", "bf16_hardware"} <= set(doc["machine"])
@@ -127,6 +132,13 @@ def test_tiny_bench_run_writes_the_json_schema(tmp_path):
                 "jax_seq_per_s", "analytic_gflop", "xla_gflop", "jax_compile_s", "jax_ms_iqr"):
         assert key in fp32, key
     assert fp32["jax_ms_median"] > 0 and fp32["torch_ms_median"] > 0
+    # the before/after baseline (nnx layers) and the peaks measured right before the case
+    assert fp32["jax_nnx_ms_median"] > 0
+    assert fp32["speedup_vs_nnx_layers"] == pytest.approx(
+        fp32["jax_nnx_ms_median"] / fp32["jax_ms_median"], rel=1e-2)
+    assert {"jax_fp32", "torch_fp32"} <= set(fp32["peaks_gflops"])
+    assert fp32["jax_fraction_of_peak"] == pytest.approx(
+        fp32["jax_gflops"] / fp32["peaks_gflops"]["jax_fp32"], rel=1e-2)
     assert fp32["jax_seq_per_s"] == pytest.approx(4 / (fp32["jax_ms_median"] / 1000), rel=1e-2)
     if bench.bf16_hardware() is None:
         assert "skipped" in recs[1]
