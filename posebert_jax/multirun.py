@@ -117,10 +117,14 @@ def _check_template(trainer) -> None:
                             "posebert_jax.multirun needs updating to the new train step")
 
 
-def make_vmapped_step(template):
+def make_vmapped_step(template, width: int | None = None):
     """jit(vmap(step)): (params[K], opt_state[K], batch[K], step, keys[K], hp[K]) ->
     (params[K], opt_state[K], metrics[K]); hp = {"lr_scale", "masked_weight",
-    "translation_weight"} (K,) float32 arrays. Params and optimizer state are donated."""
+    "translation_weight"} (K,) float32 arrays. Params and optimizer state are donated.
+
+    width: members per vmapped chain (None = all K in one vmap). With width < K the program holds
+    ceil(K / width) independent vmapped chains, which XLA:CPU's thunk executor may run side by
+    side on several cores (bench: `benchmarks/bench_multirun.py --widths`); same maths."""
     _check_template(template)
     step_fn = type(template)._train_step
 
@@ -132,11 +136,33 @@ def make_vmapped_step(template):
                            _loss=loss)
         return step_fn(view, params, opt_state, batch, step)
 
-    return jax.jit(jax.vmap(member, in_axes=(0, 0, 0, None, 0, 0)), donate_argnums=(0, 1))
+    vm = jax.vmap(member, in_axes=(0, 0, 0, None, 0, 0))
+    if width is None:
+        return jax.jit(vm, donate_argnums=(0, 1))
+    if width < 1:
+        raise MultiRunError(f"width must be >= 1, got {width}")
+
+    def chains(params, opt_state, batch, step, keys, hp):
+        K = keys.shape[0]
+        outs = []
+        for g in range(0, K, width):  # static: the group size is part of the shapes
+            part = lambda t: jax.tree.map(lambda x: x[g:g + width], t)  # noqa: E731
+            outs.append(vm(part(params), part(opt_state), part(batch), step, keys[g:g + width],
+                           part(hp)))
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs)
+
+    return jax.jit(chains, donate_argnums=(0, 1))
 
 
 def stack(trees: list) -> Any:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def stack_host_batches(batches: list[dict]) -> dict:
+    """K host batches (dicts of NumPy arrays) -> one device batch with a leading K axis: stacked
+    on the host, one transfer per key (K x keys device puts and a stack op per key cost ~3x as
+    much at K=8, lafan)."""
+    return {k: jnp.asarray(np.stack([np.asarray(b[k]) for b in batches])) for k in batches[0]}
 
 
 def unstack(tree, k: int) -> Any:
@@ -245,8 +271,18 @@ def _train_group(members, progress, tqdm, TrainState, MetricsLog, read_metrics) 
     bar = tqdm(total=t.steps, initial=step, disable=not progress, desc=f"train x{K}",
                dynamic_ncols=True, leave=True)
 
+    # the step's metrics stay stacked (K,) on the device until a log step (or a checkpoint, whose
+    # LoopState carries them): one host transfer for all members, no per-member slicing ops
+    # (a resumed member's LoopState brings the metrics pending at its checkpoint: they go first)
+    pending: list = []
+    carried = [jax.device_get(list(m.loop.pending)) for m in members]
+
+    def member_pending(host: list, k: int) -> list:
+        return carried[k] + [{kk: v[k] for kk, v in h.items()} for h in host]
+
     def save(k: int, best: bool = False):
         m = members[k]
+        m.loop.pending = member_pending(jax.device_get(pending), k)
         tree = m.trainer.checkpoint_tree(TrainState(unstack(params, k), unstack(opt_state, k),
                                                     m.loop.step))
         m.ckpt.save(m.loop.step, tree, run={"loop": m.loop.to_json(),
@@ -255,25 +291,26 @@ def _train_group(members, progress, tqdm, TrainState, MetricsLog, read_metrics) 
 
     try:
         while step < t.steps and active.any():
-            batch = stack([jax.tree.map(jnp.asarray, next(m.data_iter)) for m in members])
+            batch = stack_host_batches([next(m.data_iter) for m in members])
             # a stopped member keeps being computed (shapes are shared) but is never logged or
             # saved again: its dir holds the state it stopped with
             params, opt_state, metrics = vstep(params, opt_state, batch, jnp.asarray(step), keys, hp)
             step += 1
             last = step == t.steps
+            pending.append(metrics)
             for k, m in enumerate(members):
-                if not active[k]:
-                    continue
-                m.loop.pending.append(unstack(metrics, k))
-                m.loop.step = step
+                if active[k]:
+                    m.loop.step = step
             if step % t.log_every == 0 or last:
                 now = time.perf_counter()
+                host = jax.device_get(pending)  # the loop's one host sync per log step
+                pending = []
                 for k, m in enumerate(members):
                     if not active[k]:
                         continue
-                    host = jax.device_get(m.loop.pending)
-                    m.loop.pending = []
-                    avg = {kk: float(np.mean([h[kk] for h in host])) for kk in host[0]}
+                    mine = member_pending(host, k)
+                    m.loop.pending, carried[k] = [], []
+                    avg = {kk: float(np.mean([h[kk] for h in mine])) for kk in mine[0]}
                     avg["steps_per_s"] = (step - m.s_last) / max(now - m.t_last, 1e-9)
                     m.t_last, m.s_last = now, step
                     if not math.isfinite(avg["loss"]):
@@ -317,16 +354,30 @@ def _train_group(members, progress, tqdm, TrainState, MetricsLog, read_metrics) 
 
 
 # ------------------------------------------------------------------------- benchmark
+def _flops(compiled) -> float:
+    ca = compiled.cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    return float((ca or {}).get("flops", 0.0))
+
+
 def bench(config: str = "lafan", k: int = 8, steps: int = 20, rounds: int = 3,
-          overrides: list[str] = ()) -> dict:
+          overrides: list[str] = (), widths: tuple[int | None, ...] = (None,),
+          modes: tuple[str, ...] = ("with_data", "compute_only")) -> dict:
     """Throughput of K vmapped runs against K sequential lone runs, measured side by side in this
-    process: rounds of (`steps` lone steps, `steps` vmapped steps), data pipeline included (each
-    member draws its own batches) and, separately, compute only (one fixed batch). Returns
-    median ms per step of each and the throughput ratio K * t_lone / t_vmapped."""
+    process: rounds of (`steps` lone steps, `steps` steps of each K-run program), with the data
+    pipeline as the loops run it (each member draws its own batch: `train._to_device` for the
+    lone run, `stack_host_batches` for the group) and compute only (one fixed batch). Every
+    block is timed in wall seconds and in this process's CPU seconds (on a shared core, CPU time
+    is the work done; wall time counts the other processes too).
+
+    widths: K-run programs to time, each `make_vmapped_step(width=w)` (None = one vmap of K).
+    Returns per mode and program: median ms per step (wall, cpu), the throughput ratio
+    K * t_lone / t_K (wall and cpu), the compiled programs' FLOPs per step and compile seconds.
+    """
     from posebert_jax import data as data_lib
     from posebert_jax.config import apply_overrides, load_config
     from posebert_jax.store import MotionStore
-    from posebert_jax.train import Trainer, resolve_model_config
+    from posebert_jax.train import Trainer, _to_device, resolve_model_config
     base = apply_overrides(load_config(config), list(overrides))
     store = MotionStore.open(base.data.store)
     cfgs = [apply_overrides(base, [f"train.seed={s}"]) for s in range(k)]
@@ -337,51 +388,66 @@ def bench(config: str = "lafan", k: int = 8, steps: int = 20, rounds: int = 3,
         store, c.data.train_split, window=c.data.window, batch_size=c.train.batch_size,
         seed=c.train.seed, data_cfg=c.data, mask_cfg=c.mask, aug_cfg=c.augment)) for c in cfgs]
     lone = trainers[0]
-    st = lone.init_state()
-    p1, o1 = st.params, st.opt_state
-    pk = stack([t.init_params for t in trainers])
-    ok = stack([t.tx.init(t.init_params) for t in trainers])
     keys = jnp.stack([t.base_key for t in trainers])
     hp = member_hparams(cfgs)
-    vstep = make_vmapped_step(lone)
-    b1 = jax.tree.map(jnp.asarray, next(iters[0]))
-    bk = stack([jax.tree.map(jnp.asarray, next(it)) for it in iters])
-
-    def run_lone(n, fresh):
-        nonlocal p1, o1
+    b1 = _to_device(next(iters[0]))
+    bk = stack_host_batches([next(it) for it in iters])
+    st = lone.init_state()
+    state = {"lone": [st.params, st.opt_state]}
+    progs, info = {}, {}
+    t0 = time.perf_counter()
+    c = lone.train_step.lower(state["lone"][0], state["lone"][1], b1, jnp.asarray(0)).compile()
+    info["lone"] = {"flops_per_step": _flops(c), "compile_s": time.perf_counter() - t0}
+    for w in widths:
+        name = f"vmap{k}" if w is None or w >= k else f"vmap{w}x{-(-k // w)}"
+        state[name] = [stack([t.init_params for t in trainers]),
+                       stack([t.tx.init(t.init_params) for t in trainers])]
+        f = make_vmapped_step(lone, None if w is None or w >= k else w)
         t0 = time.perf_counter()
-        for i in range(n):
-            b = jax.tree.map(jnp.asarray, next(iters[0])) if fresh else b1
-            p1, o1, m = lone.train_step(p1, o1, b, jnp.asarray(i))
-        jax.block_until_ready(m)
-        return (time.perf_counter() - t0) / n
+        c = f.lower(*state[name], bk, jnp.asarray(0), keys, hp).compile()
+        info[name] = {"flops_per_step": _flops(c), "compile_s": time.perf_counter() - t0}
+        progs[name] = f
 
-    def run_vmapped(n, fresh):
-        nonlocal pk, ok
-        t0 = time.perf_counter()
+    def run(name, n, fresh):
+        p, o = state[name]
+        w0, c0 = time.perf_counter(), time.process_time()
         for i in range(n):
-            b = stack([jax.tree.map(jnp.asarray, next(it)) for it in iters]) if fresh else bk
-            pk, ok, m = vstep(pk, ok, b, jnp.asarray(i), keys, hp)
+            if name == "lone":
+                b = _to_device(next(iters[0])) if fresh else b1
+                p, o, m = lone.train_step(p, o, b, jnp.asarray(i))
+            else:
+                b = stack_host_batches([next(it) for it in iters]) if fresh else bk
+                p, o, m = progs[name](p, o, b, jnp.asarray(i), keys, hp)
         jax.block_until_ready(m)
-        return (time.perf_counter() - t0) / n
+        state[name] = [p, o]
+        return (time.perf_counter() - w0) / n, (time.process_time() - c0) / n
 
-    run_lone(2, False), run_vmapped(2, False)  # compile
-    res = {}
-    for fresh, tag in ((True, "with_data"), (False, "compute_only")):
-        lo, vm = [], []
+    for name in state:  # warm up (the first call of a jitted function pays its dispatch cache)
+        run(name, 1, False)
+    res = {"programs": info}
+    for mode in modes:
+        times = {name: [] for name in state}
         for _ in range(rounds):
-            lo.append(run_lone(steps, fresh))
-            vm.append(run_vmapped(steps, fresh))
-        t1, tk = float(np.median(lo)), float(np.median(vm))
-        res[tag] = {"lone_ms_per_step": 1000 * t1, "vmapped_ms_per_step": 1000 * tk,
-                    "throughput_ratio": k * t1 / tk}
-    res.update(config=config, k=k, steps=steps, rounds=rounds, devices=str(jax.devices()))
+            for name in state:
+                times[name].append(run(name, steps, mode == "with_data"))
+        med = {name: np.median(np.asarray(v), axis=0) for name, v in times.items()}
+        res[mode] = {}
+        for name, (wall, cpu) in med.items():
+            row = {"wall_ms_per_step": 1000 * wall, "cpu_ms_per_step": 1000 * cpu}
+            if name != "lone":
+                row["throughput_ratio"] = k * med["lone"][0] / wall
+                row["throughput_ratio_cpu"] = k * med["lone"][1] / cpu
+            res[mode][name] = row
+    res.update(config=config, k=k, steps=steps, rounds=rounds, devices=str(jax.devices()),
+               overrides=list(overrides))
     return res
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m posebert_jax.multirun",
-                                description="K vmapped runs vs K sequential runs: throughput ratio")
+                                description="K vmapped runs vs K sequential runs: throughput ratio "
+                                            "(benchmarks/bench_multirun.py adds the machine and a "
+                                            "matmul peak)")
     p.add_argument("--config", default="lafan")
     p.add_argument("--k", type=int, default=8)
     p.add_argument("--steps", type=int, default=20, help="steps per timed block")
@@ -390,11 +456,10 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     r = bench(a.config, a.k, a.steps, a.rounds, a.overrides)
     for tag in ("with_data", "compute_only"):
-        x = r[tag]
-        print(f"{tag:>12}: lone {x['lone_ms_per_step']:.1f} ms/step, {a.k} vmapped "
-              f"{x['vmapped_ms_per_step']:.1f} ms/step -> {x['throughput_ratio']:.2f}x the "
-              f"throughput of {a.k} sequential runs")
-    print(r)
+        lo, x = r[tag]["lone"], r[tag][f"vmap{a.k}"]
+        print(f"{tag:>12}: lone {lo['wall_ms_per_step']:.1f} ms/step, {a.k} vmapped "
+              f"{x['wall_ms_per_step']:.1f} ms/step -> {x['throughput_ratio']:.2f}x the "
+              f"throughput of {a.k} sequential runs (CPU time: {x['throughput_ratio_cpu']:.2f}x)")
     return 0
 
 

@@ -48,6 +48,47 @@ def test_member_k_matches_the_lone_run(store_path, tmp_path):
     assert json.loads((tmp_path / "v1" / "config.json").read_text())["optim"]["lr"] == 0.003
 
 
+def test_chained_and_one_vmap_programs_take_the_lone_steps(store_path):
+    """make_vmapped_step with all K members in one vmap, and as chains of width 2 (2 + 1 members),
+    match each member's lone jitted train step, fed the same batches, for 3 steps."""
+    import dataclasses
+
+    from posebert_jax import data as data_lib
+    from posebert_jax.store import MotionStore
+    from posebert_jax.train import Trainer, _to_device, resolve_model_config
+    store = MotionStore.open(store_path)
+    cfgs = [_cfg(store_path, m) for m in MEMBERS]
+    mc = resolve_model_config(cfgs[0], store)
+    cfgs = [dataclasses.replace(c, model=mc) for c in cfgs]
+    trainers = [Trainer(c, mc, store.skeleton) for c in cfgs]
+    iters = [iter(data_lib.make_train_dataset(
+        store, c.data.train_split, window=c.data.window, batch_size=c.train.batch_size,
+        seed=c.train.seed, data_cfg=c.data, mask_cfg=c.mask, aug_cfg=c.augment)) for c in cfgs]
+    host = [[next(it) for it in iters] for _ in range(3)]        # [step][member]
+    hp, keys = multirun.member_hparams(cfgs), jax.numpy.stack([t.base_key for t in trainers])
+    lone = []
+    for k, t in enumerate(trainers):
+        st = t.init_state()
+        p, o = st.params, st.opt_state
+        for s in range(3):
+            p, o, m = t.train_step(p, o, _to_device(host[s][k]), jax.numpy.asarray(s))
+        lone.append((p, m))
+    finals = {}
+    for width in (None, 2):
+        step = multirun.make_vmapped_step(trainers[0], width)
+        p = multirun.stack([t.init_params for t in trainers])
+        o = multirun.stack([t.tx.init(t.init_params) for t in trainers])
+        for s in range(3):
+            p, o, m = step(p, o, multirun.stack_host_batches(host[s]), jax.numpy.asarray(s), keys, hp)
+        finals[width] = p
+        for k, (lp, lm) in enumerate(lone):
+            for a, b in zip(jax.tree.leaves(lp), jax.tree.leaves(multirun.unstack(p, k))):
+                np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=2e-4, atol=2e-6)
+            np.testing.assert_allclose(float(m["loss"][k]), float(lm["loss"]), rtol=1e-4)
+    for a, b in zip(jax.tree.leaves(finals[None]), jax.tree.leaves(finals[2])):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-7)
+
+
 def test_a_vmapped_member_resumes_alone(store_path, tmp_path):
     cfgs = [_cfg(store_path, m + ["train.steps=3"]) for m in MEMBERS[:2]]
     multirun.train_vmapped(cfgs, [tmp_path / "v0", tmp_path / "v1"], progress=False)
