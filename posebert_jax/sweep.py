@@ -687,11 +687,13 @@ def _val_curve(workdir: Path, seen: int) -> list[tuple[int, float]]:
 
 
 def search(study: Study, out: str | Path, *, trials: int, storage: str, extra: list[str] = (),
-           poll_s: float = 2.0, env: dict | None = None, progress: bool = True):
+           poll_s: float = 2.0, env: dict | None = None, progress: bool = True, pruner=None):
     """Runs `trials` Optuna trials of `study.SEARCH` in this process (start it on as many
     processes / hosts as wanted with the same storage). Each trial is a point like a grid's
     (its own work dir and process); its validation losses are reported as they are logged, and a
-    trial the pruner stops is killed. Returns the optuna Study."""
+    trial the pruner stops is killed (user attribute "pruned_at" = the step). pruner: this
+    worker's Optuna pruner (default MedianPruner(3 startup trials, 1 warm-up step)). Returns the
+    optuna Study; `search_summary` says what became of each trial."""
     import optuna
     if not study.search:
         raise StudyError(f"{study.path}: --search needs a SEARCH dict in the study")
@@ -699,8 +701,8 @@ def search(study: Study, out: str | Path, *, trials: int, storage: str, extra: l
     out.mkdir(parents=True, exist_ok=True)
     ostudy = optuna.create_study(study_name=study.name, storage=make_storage(storage),
                                  load_if_exists=True, direction="minimize",
-                                 pruner=optuna.pruners.MedianPruner(n_startup_trials=3,
-                                                                    n_warmup_steps=1))
+                                 pruner=pruner or optuna.pruners.MedianPruner(
+                                     n_startup_trials=3, n_warmup_steps=1))
 
     def objective(trial):
         point = _suggest(trial, study.search)
@@ -716,17 +718,22 @@ def search(study: Study, out: str | Path, *, trials: int, storage: str, extra: l
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                                     env={**os.environ, **(env or {})})
             seen, reported = 0, set()
-            while proc.poll() is None:
-                time.sleep(poll_s)
+            running = True
+            while running:
+                running = proc.poll() is None
+                if running:
+                    time.sleep(poll_s)
+                # after the exit too: the rows logged since the last poll are reported as well
                 new = _val_curve(wd, seen)
                 seen += len(new)
                 for r in new:
                     if r.get("kind") == "val" and r["step"] not in reported:
                         reported.add(r["step"])
                         trial.report(r["loss"], r["step"])
-                        if trial.should_prune():
+                        if running and trial.should_prune():
                             proc.terminate()
                             proc.wait()
+                            trial.set_user_attr("pruned_at", r["step"])
                             raise optuna.TrialPruned(f"pruned at step {r['step']}")
         if proc.returncode != 0 or not (wd / RESULT_FILE).exists():
             raise RuntimeError(f"trial {trial.number} failed (exit {proc.returncode}); see {wd / LOG_FILE}")
@@ -734,6 +741,23 @@ def search(study: Study, out: str | Path, *, trials: int, storage: str, extra: l
 
     ostudy.optimize(objective, n_trials=trials, catch=(RuntimeError,), show_progress_bar=progress)
     return ostudy
+
+
+def search_summary(ostudy) -> str:
+    """One line per trial (number, state, value or the step it was pruned at, work dir), then the
+    counts by state: what `sweep --search` prints at the end."""
+    lines, counts = [], {}
+    for t in ostudy.trials:
+        state = t.state.name
+        counts[state] = counts.get(state, 0) + 1
+        # (Optuna records a pruned trial's last reported loss as its value: the state decides)
+        what = (f"pruned at step {t.user_attrs['pruned_at']}" if "pruned_at" in t.user_attrs else
+                f"value {t.value:.5g}" if t.value is not None else "")
+        lines.append(f"trial {t.number}: {state} {what} {t.params} "
+                     f"({t.user_attrs.get('workdir', '-')})".replace("  ", " "))
+    lines.append(f"{len(ostudy.trials)} trials: " + ", ".join(f"{n} {s.lower()}"
+                                                          for s, n in sorted(counts.items())))
+    return "\n".join(lines)
 
 
 def _objective_value(study: Study, result: dict) -> float:
@@ -780,7 +804,8 @@ def main(args) -> int:
             raise StudyError("--search needs Optuna: pip install 'posebert-jax[sweep]'") from e
         ost = search(study, out, trials=args.search, storage=args.storage or str(out / "optuna.journal"),
                      extra=extra, progress=not args.no_progress)
-        done = [t for t in ost.trials if t.value is not None]
+        print(search_summary(ost))
+        done = [t for t in ost.trials if t.state.name == "COMPLETE"]  # pruned ones have values too
         if done:
             print(f"best trial {ost.best_trial.number}: {study.objective} {ost.best_value:.5g} "
                   f"with {ost.best_params} ({ost.best_trial.user_attrs.get('workdir')})")

@@ -306,3 +306,28 @@ def test_optuna_search_shares_one_study_through_a_journal(store_path, tmp_path):
     for t in done:
         res = json.loads((Path(t.user_attrs["workdir"]) / sweep.RESULT_FILE).read_text())
         assert t.value == pytest.approx(res["best_val_loss"])
+
+
+def test_optuna_pruner_kills_a_bad_trial_and_the_runner_reports_it(store_path, tmp_path):
+    optuna = pytest.importorskip("optuna", reason="the search mode needs the optional extra [sweep]")
+    # a run far too long to finish during the test (time limit as a safety net): only a prune
+    # at its first validation (step 3) can end it quickly
+    fixed = {"train.steps": 100000, "train.eval_every": 3, "ckpt.every": 1000,
+             "train.time_limit_s": 600.0}
+    path = _write_study(tmp_path / "s.py", store_path, [], fixed)
+    path.write_text(path.read_text().replace("def get_sweep():", "def _unused():")
+                    + "\nSEARCH = {'optim.lr': ('log', 1e-4, 1e-2)}\n")
+    study = sweep.load_study(path)
+    # every validation loss is > 0: this pruner must prune at the first report
+    must_prune = optuna.pruners.ThresholdPruner(upper=0.0)
+    ost = sweep.search(study, tmp_path / "out", trials=1, storage=str(tmp_path / "j.journal"),
+                       env=FAST_ENV, progress=False, poll_s=0.2, pruner=must_prune)
+    (trial,) = ost.trials
+    assert trial.state == optuna.trial.TrialState.PRUNED
+    assert trial.user_attrs["pruned_at"] == min(trial.intermediate_values) == 3
+    wd = Path(trial.user_attrs["workdir"])
+    assert not (wd / sweep.RESULT_FILE).exists()  # killed, never scored
+    steps = [json.loads(l)["step"] for l in (wd / "metrics.jsonl").read_text().splitlines()]
+    assert max(steps) < 100000
+    summary = sweep.search_summary(ost)
+    assert "trial 0: PRUNED pruned at step 3" in summary and summary.endswith("1 trials: 1 pruned")
