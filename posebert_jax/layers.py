@@ -10,6 +10,7 @@ Why (measured with a jax.profiler trace of the `smpl` train step, 1 core; see th
   on a 512x512x512 product). Here x^T is materialised row-major first (a rank-3 transpose
   that XLA cannot fold into the dot as a layout change), so the dot is a plain row-major
   product that YNNPACK runs, in bf16 with f32 accumulation where the model computes in bf16.
+  (In f32 the row-contracting dot is left as is: XLA's Eigen dot is as fast and the copy is not.)
   All three products accumulate in f32 (`preferred_element_type`); the weight and bias
   gradients come out in f32 (the master weights' dtype).
 * `dropout`: the same Threefry-2x32 bits as `jax.random.bits` (hence the same masks as
@@ -30,6 +31,10 @@ from jax import lax
 __all__ = ["Linear", "dense", "dropout", "threefry2x32", "threefry_bits"]
 
 _F32 = jnp.float32
+# Compute dtypes whose weight gradient stays a dot contracting the rows of both operands (XLA:CPU
+# runs it as an Eigen dot): for f32 that measured 1.03x (smpl B32xT16) to 1.23x (lafan B128xT16)
+# faster than copying x^T first; for bf16 the copy wins (AMX YNNPACK dot vs an f32 upcast).
+_WGRAD_TN = ("float32",)
 
 
 # ------------------------------------------------------------------------------------ Linear
@@ -72,7 +77,11 @@ def _dense_vjp_bwd(dtype, res, g):
     # dx = g w^T: contracts the minor axis of both (an "NT" product YNNPACK takes as is)
     dx = lax.dot_general(g2, w, (((1,), (1,)), ((), ())), preferred_element_type=_F32)
     dx = dx.astype(xm.dtype).reshape(xm.shape[1:])
-    dk = jnp.dot(_transposed(x2), g2, preferred_element_type=_F32).astype(km.dtype)
+    if jnp.dtype(dtype).name in _WGRAD_TN:
+        dk = lax.dot_general(x2, g2, (((0,), (0,)), ((), ())), preferred_element_type=_F32)
+    else:
+        dk = jnp.dot(_transposed(x2), g2, preferred_element_type=_F32)
+    dk = dk.astype(km.dtype)
     db = None if bm is None else jnp.sum(g2.astype(_F32), axis=0).astype(bm.dtype)
     return dx, dk, db
 

@@ -17,8 +17,11 @@ def _np64(x):
     return np.asarray(jnp.asarray(x, jnp.float32), np.float64)
 
 
+@pytest.mark.parametrize("wgrad_copy", [False, True])
 @pytest.mark.parametrize("use_bias", [True, False])
-def test_dense_forward_and_gradients_match_numpy_float64(use_bias):
+def test_dense_forward_and_gradients_match_numpy_float64(use_bias, wgrad_copy, monkeypatch):
+    # both weight-gradient forms: the row-contracting dot (f32) and x^T copied first (bf16's)
+    monkeypatch.setattr(layers, "_WGRAD_TN", () if wgrad_copy else ("float32",))
     rng = np.random.default_rng(0)
     x = rng.normal(size=(3, 5, 7)).astype(np.float32)
     w = rng.normal(size=(7, 4)).astype(np.float32)
