@@ -19,8 +19,9 @@ import sys
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
+    from posebert_jax.configs import names  # the preset files themselves (cheap: no imports)
     p.add_argument("--config", default="lafan",
-                   help="a preset (tiny, smpl, mano, lafan), a .py file with get_config(), or a "
+                   help=f"a preset ({', '.join(names())}), a .py file with get_config(), or a "
                         "saved config.json (default: %(default)s)")
     p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[],
                    metavar="KEY=VALUE",
