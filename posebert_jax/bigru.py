@@ -27,8 +27,8 @@ import jax.numpy as jnp
 from flax import nnx
 
 from posebert_jax.model import (FeedForward, PoseBERT, PoseBERTConfig, _dropout, _Keys, _linear,
-                                _norm, init_pose_heads, pose_outputs, translation_start,
-                                window_roughness)
+                                _norm, gate_visible, init_pose_heads, pose_outputs,
+                                translation_start, window_roughness)
 
 __all__ = ["BiGRU", "BiGRULayer"]
 
@@ -140,4 +140,7 @@ class BiGRU(nnx.Module):
             if with_t:
                 yt = self.transl_regressors[r](x, yt, cfg.regressor_iters, keys)
                 layers_t.append(yt)
+        if cfg.visible_gate:
+            y, layers = gate_visible(self.visible_gate[...], inputs[..., :cfg.output_dim],
+                                     visible, y, layers)
         return pose_outputs(cfg, y, layers, yt, layers_t)

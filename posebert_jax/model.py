@@ -134,6 +134,15 @@ class PoseBERTConfig:
     noise_conditioning: add a learned embedding of the window's roughness (the same statistic,
         over runs of three visible frames) to every token, so the blocks and regressors know
         whether the visible frames are noisy or clean (cf. noise-level maps in image denoisers).
+    visible_gate: (init_from="input") let clean visible frames pass through: every visible frame's
+        output (and every `layers` entry) becomes input + g * (output - input), masked frames
+        untouched, with one gate per window g = sigmoid(s * (r - c)), r = `channel_roughness` of
+        the visible input (mean over channels of the log mean squared second difference, which
+        separates fast clean motion from noise better than the mean over channels), learned
+        (s, c) = (2, -7) at init (g < 0.1 for clean LAFAN1 windows, > 0.95 at 0.05 rad noise);
+        g = 1 where the window has no run of three visible frames (no evidence either way). With
+        g = 0 a visible frame's output is its input exactly; the model need not spend steps
+        learning the identity on clean frames (the fill task).
     predict_translation: also regress (x2d, y2d, nearness) of the root, own regressor.
     mean_pose: (J*6,) 6D starting pose; None -> identity rotation per joint.
     mean_transl: (3,) starting (x2d, y2d, nearness); None -> zeros (image centre, z = 1).
@@ -161,6 +170,7 @@ class PoseBERTConfig:
     start_filter: int = 0
     start_filter_gate: bool = False
     noise_conditioning: bool = False
+    visible_gate: bool = False
     predict_translation: bool = False
     mean_pose: tuple[float, ...] | None = None
     mean_transl: tuple[float, ...] | None = None
@@ -192,6 +202,9 @@ class PoseBERTConfig:
         if not _is_int(self.start_filter) or self.start_filter < 0 or (
                 self.start_filter and self.start_filter % 2 == 0):
             bad(f"start_filter must be 0 or an odd number of taps, got {self.start_filter!r}")
+        if self.visible_gate and self.init_from != "input":
+            bad(f"visible_gate passes visible frames' inputs through: it needs init_from='input', "
+                f"got {self.init_from!r}")
         if self.init_from == "input" and self.input_dim < 6 * self.num_joints:
             bad(f"init_from='input' starts from inputs[..., :6*num_joints] (a rotation input), "
                 f"but input_dim={self.input_dim} < 6*num_joints={6 * self.num_joints}")
@@ -282,6 +295,40 @@ def window_roughness(values, visible):
     per = jnp.mean(d2 ** 2, axis=-1)                                           # (B, T-2)
     mean = jnp.sum(per * vis3, axis=1) / jnp.maximum(jnp.sum(vis3, axis=1), 1.0)
     return jnp.log(mean + 1e-8)
+
+
+def channel_roughness(values, visible):
+    """(B,) mean over channels of log(mean squared second difference + 1e-8) over runs of three
+    visible frames of (B, T, C), and (B,) the number of such runs (0: no evidence; log(1e-8)).
+
+    Noise roughens every channel; fast clean motion only a few (the fast joints), which the plain
+    mean of `window_roughness` lets dominate.
+    """
+    if values.shape[1] < 3:
+        return (jnp.full(values.shape[:1], jnp.log(1e-8), values.dtype),
+                jnp.zeros(values.shape[:1], values.dtype))
+    d2 = values[:, 2:] - 2.0 * values[:, 1:-1] + values[:, :-2]
+    vis3 = (visible[:, 2:] & visible[:, 1:-1] & visible[:, :-2]).astype(values.dtype)
+    runs = jnp.sum(vis3, axis=1)                                                 # (B,)
+    per = jnp.einsum("btc,bt->bc", d2 ** 2, vis3) / jnp.maximum(runs, 1.0)[:, None]
+    return jnp.mean(jnp.log(per + 1e-8), axis=-1), runs
+
+
+def gate_visible(gate, start, visible, y, layers, frames=None):
+    """`visible_gate`: visible frames' estimates y (B, Q, C) and each of `layers` pulled back to
+    their inputs `start` (B, T, C) by the per-window gate sigmoid(gate[0] * (r - gate[1])) (1 where
+    the window has no run of three visible frames); frames: the static indices Q of y (None = all).
+    -> (y, layers)."""
+    rough, runs = channel_roughness(start, visible)
+    g = jax.nn.sigmoid(gate[0] * (rough - gate[1]))[:, None, None]
+    visible = visible & (runs > 0)[:, None]      # no evidence: the estimate as it is (g = 1)
+    if frames is not None:
+        start, visible = start[:, frames], visible[:, frames]
+    vis = visible[..., None]
+
+    def blend(v):  # masked frames exactly as estimated; g = 0 gives the input exactly
+        return jnp.where(vis, start + g * (v - start), v)
+    return blend(y), [blend(v) for v in layers]
 
 
 def temporal_filter(values, weights):
@@ -476,6 +523,8 @@ def init_pose_heads(module: nnx.Module, cfg: "PoseBERTConfig", *, dtype, rngs) -
             module.start_gate = nnx.Param(jnp.array([0.0, -2.0], jnp.float32))
     if cfg.noise_conditioning:
         module.noise_embed = _linear(1, cfg.dim, dtype=dtype, rngs=rngs)
+    if cfg.visible_gate:  # (slope, threshold) of the gate on log roughness, see the config
+        module.visible_gate = nnx.Param(jnp.array([2.0, -7.0], jnp.float32))
     if cfg.predict_translation:
         module.transl_regressors = regressors(3)
 
@@ -615,6 +664,9 @@ class PoseBERT(nnx.Module):
                 if with_t:
                     yt = self.transl_regressors[0](x, yt, 1, keys)
                     layers_t.append(yt)
+        if cfg.visible_gate:
+            y, layers = gate_visible(self.visible_gate[...], inputs[..., :cfg.output_dim],
+                                     visible, y, layers, idx)
 
         return pose_outputs(cfg, y, layers, yt, layers_t)
 

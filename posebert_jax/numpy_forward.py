@@ -156,6 +156,19 @@ def _roughness(values, visible):
     return np.log(mean + 1e-8)
 
 
+def _channel_roughness(values, visible):
+    """(B,) mean over channels of log(mean squared second difference + 1e-8) over runs of three
+    visible frames, and (B,) the number of runs."""
+    B, T, C = values.shape
+    if T < 3:
+        return np.full(B, math.log(1e-8)), np.zeros(B)
+    d2 = values[:, 2:] - 2.0 * values[:, 1:-1] + values[:, :-2]
+    vis3 = (visible[:, 2:] & visible[:, 1:-1] & visible[:, :-2]).astype(values.dtype)
+    runs = vis3.sum(1)
+    per = ((d2 ** 2) * vis3[..., None]).sum(1) / np.maximum(runs, 1.0)[:, None]
+    return np.log(per + 1e-8).mean(-1), runs
+
+
 def _temporal_filter(values, taps):
     """(B, T, C) filtered along T by K (odd) taps, edges padded by replication."""
     r, T = len(taps) // 2, values.shape[1]
@@ -270,6 +283,13 @@ def numpy_forward(weights, inputs, mask, *, dtype=np.float64) -> dict:
             y = regress("regressors/0", x, y, 1)
             if with_t:
                 yt = regress("transl_regressors/0", x, yt, 1)
+
+    if cfg.get("visible_gate"):  # visible frames pulled back to their inputs, per-window gate
+        x0 = inputs[..., :out_dim]
+        rough, runs = _channel_roughness(x0, visible)
+        s, c = W["visible_gate"]
+        g = np.where(runs > 0, _sigmoid(s * (rough - c)), 1.0)[:, None, None]
+        y = np.where(visible[..., None], x0 + g * (y - x0), y)
 
     out = {"sixd": y, "rotmats": sixd_to_rotmat(y.reshape(B, T, J, 6))}
     if with_t:

@@ -164,8 +164,8 @@ def export_onnx(model, out, *, window: int | None = None, force: bool = False,
     cfg = model.cfg
     if getattr(cfg, "arch", "posebert") != "posebert":
         raise ExportError(f"only PoseBERT models export to ONNX (model.arch={cfg.arch!r})")
-    rough = cfg.noise_conditioning or (cfg.init_from == "input" and cfg.start_filter
-                                       and cfg.start_filter_gate)
+    rough = cfg.noise_conditioning or getattr(cfg, "visible_gate", False) or (
+        cfg.init_from == "input" and cfg.start_filter and cfg.start_filter_gate)
     if cfg.pos_encoding == "sine":
         if not window:
             raise ExportError("a sine-PE model exports for a fixed window: pass window=T")

@@ -164,6 +164,8 @@ def TorchPoseBERT(cfg):
                     self.start_gate = nn.Parameter(torch.tensor([0.0, -2.0]))
             if cfg.noise_conditioning:
                 self.noise_embed = nn.Linear(1, cfg.dim)
+            if cfg.visible_gate:
+                self.visible_gate = nn.Parameter(torch.tensor([2.0, -7.0]))
             mean = (np.asarray(cfg.mean_pose, np.float32) if cfg.mean_pose is not None
                     else _identity_sixd(cfg.num_joints))
             self.register_buffer("mean_pose", torch.as_tensor(mean))
@@ -211,6 +213,17 @@ def TorchPoseBERT(cfg):
                 for _ in range(cfg.regressor_iters):
                     y = self.regressors[0](x, y, 1)
                     layers.append(y)
+            if cfg.visible_gate:  # model.gate_visible: visible frames pulled back to the input
+                x0, vis = inputs[..., :cfg.output_dim], visible[..., None]
+                d2 = x0[:, 2:] - 2.0 * x0[:, 1:-1] + x0[:, :-2]
+                v3 = (visible[:, 2:] & visible[:, 1:-1] & visible[:, :-2]).to(x0.dtype)
+                runs = v3.sum(1)
+                per = torch.einsum("btc,bt->bc", d2 ** 2, v3) / runs.clamp(min=1.0)[:, None]
+                s, c = self.visible_gate[0], self.visible_gate[1]
+                g = torch.sigmoid(s * (torch.log(per + 1e-8).mean(-1) - c))
+                g = torch.where(runs > 0, g, torch.ones_like(g))[:, None, None]
+                layers = [torch.where(vis, x0 + g * (v - x0), v) for v in layers]
+                y = layers[-1]
             rot = _sixd_to_rotmat(torch, y.float().reshape(B, T, cfg.num_joints, 6))
             return {"sixd": y, "rotmats": rot, "layers": torch.stack(layers)}
 

@@ -127,6 +127,8 @@ def hand_param_count(cfg):
         total += cfg.start_filter + (2 if cfg.start_filter_gate else 0)  # taps (+ gate a, b)
     if cfg.noise_conditioning:
         total += 2 * D  # Linear(1, D)
+    if cfg.visible_gate:
+        total += 2  # slope and threshold of the gate
     return total
 
 
@@ -160,7 +162,8 @@ def test_smpl_param_count_matches_paper():
 
 @pytest.mark.parametrize("kw", [dict(share_regressor=False), dict(regressor_at_end=True),
                                 dict(pos_encoding="sine"), dict(predict_translation=True),
-                                dict(predict_translation=True, share_regressor=False)])
+                                dict(predict_translation=True, share_regressor=False),
+                                dict(init_from="input", visible_gate=True)])
 def test_variant_param_counts(kw):
     cfg = tiny(**kw)
     assert count_params(make(cfg)) == hand_param_count(cfg)
