@@ -43,12 +43,13 @@ LINEAR = MATCHED + ["model.init_fill='linear'"]
 SMALL = ["model.dim=128", "model.num_heads=4", "model.head_dim=32", "model.mlp_dim=256"]
 FILTER = LINEAR + ["model.start_filter=9"]
 
-# The `lafan` preset's recipe.
-PRESET = FILTER + ["train.position_weight=10.0", "model.start_filter_gate=True",
-                   "model.noise_conditioning=True"] + SMALL
+# The `lafan` preset's recipe until session 3, then with clean visible frames passed through.
+NOISE_CONDITIONING = FILTER + ["train.position_weight=10.0", "model.start_filter_gate=True",
+                               "model.noise_conditioning=True"] + SMALL
+PRESET = NOISE_CONDITIONING + ["model.visible_gate=True"]
 
 # Cumulative; each row adds one lever to an earlier one. The `lafan` preset is
-# "noise_conditioning_small".
+# "visible_gate_small".
 VARIANTS: dict[str, list[str]] = {
     "paper_mean_start": PAPER_FROM_INPUT + ["model.init_from='mean'"],
     "paper_from_input": PAPER_FROM_INPUT,
@@ -62,7 +63,8 @@ VARIANTS: dict[str, list[str]] = {
     "position_loss": FILTER + ["train.position_weight=10.0"],
     "position_loss_small": FILTER + ["train.position_weight=10.0"] + SMALL,
     "gated_filter_small": FILTER + ["train.position_weight=10.0", "model.start_filter_gate=True"] + SMALL,
-    "noise_conditioning_small": PRESET,
+    "noise_conditioning_small": NOISE_CONDITIONING,
+    "visible_gate_small": PRESET,
     "no_augmentation": PRESET + ["augment.yaw=False", "augment.mirror=False",
                                  "augment.time_warp=False", "augment.reverse=False"],
 }
