@@ -61,27 +61,28 @@ def _best(f, *args, reps: int) -> tuple[float, float]:
 
 
 def matmul_rates(k: int, reps: int) -> dict:
-    """GFLOP/s (from the best wall time) of an f32 1024^3 dot and of the lafan step's widest matmul
-    (512 tokens x 260 -> 256, the regressor's first layer) alone and as a K-batched dot_general."""
+    """GFLOP/s of an f32 1024^3 dot and of the lafan step's widest matmul (512 tokens x 260 -> 256,
+    the regressor's first layer) alone and as a K-batched dot_general; from the best wall time and
+    (in "*_cpu") from the best CPU time, the one to read on a core shared with other processes."""
     rng = np.random.default_rng(0)
     r = lambda *s: jnp.asarray(rng.standard_normal(s), jnp.float32)  # noqa: E731
     out = {}
-    n = 1024
-    w, c = _best(jax.jit(jnp.dot), r(n, n), r(n, n), reps=reps)
-    out["peak_1024^3"] = 2 * n ** 3 / w / 1e9
     m, kk, nn = 512, 260, 256
     f = 2 * m * kk * nn
-    w, _ = _best(jax.jit(jnp.dot), r(m, kk), r(kk, nn), reps=reps * 5)
-    out["step_shape_lone"] = f / w / 1e9
     bmm = jax.jit(lambda a, b: jnp.einsum("bmk,bkn->bmn", a, b))
-    w, _ = _best(bmm, r(k, m, kk), r(k, kk, nn), reps=reps)
-    out[f"step_shape_batched_{k}"] = k * f / w / 1e9
+    for name, fn, args, flops, n in (
+            ("peak_1024^3", jax.jit(jnp.dot), (r(1024, 1024), r(1024, 1024)), 2 * 1024 ** 3, reps),
+            ("step_shape_lone", jax.jit(jnp.dot), (r(m, kk), r(kk, nn)), f, reps * 5),
+            (f"step_shape_batched_{k}", bmm, (r(k, m, kk), r(k, kk, nn)), k * f, reps)):
+        w, c = _best(fn, *args, reps=n)
+        out[name] = flops / w / 1e9
+        out[name + "_cpu"] = flops / max(c, 1e-9) / 1e9
     return out
 
 
-def dispatch_overhead_ms(reps: int = 50) -> float:
-    """Wall ms of a jitted identity on the lafan step's argument pytrees (params, optimizer state,
-    batch, step), donated: what one step pays besides its kernels."""
+def dispatch_overhead_ms(reps: int = 50) -> tuple[float, float]:
+    """(wall ms, CPU ms) of a jitted identity on the lafan step's argument pytrees (params,
+    optimizer state, batch, step), donated: what one step pays besides its kernels."""
     import dataclasses
 
     from posebert_jax import data as data_lib
@@ -99,11 +100,11 @@ def dispatch_overhead_ms(reps: int = 50) -> float:
     ident = jax.jit(lambda p, o, b, s: (p, o, {"loss": jnp.sum(b["valid"]) * s}),
                     donate_argnums=(0, 1))
     p, o, m = ident(st.params, st.opt_state, b, jnp.asarray(0))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in range(reps):
         p, o, m = ident(p, o, b, jnp.asarray(i))
     jax.block_until_ready(m)
-    return 1000 * (time.perf_counter() - t0) / reps
+    return (1000 * (time.perf_counter() - t0) / reps, 1000 * (time.process_time() - c0) / reps)
 
 
 def table(res: dict, k: int) -> str:
@@ -150,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     mm = matmul_rates(a.k, reps=3 if a.quick else 5)
     print("matmul GFLOP/s: " + ", ".join(f"{n} {v:.1f}" for n, v in mm.items()), flush=True)
     disp = dispatch_overhead_ms()
-    print(f"dispatch overhead of one jitted call with the step's pytrees: {disp:.2f} ms", flush=True)
+    print(f"dispatch overhead of one jitted call with the step's pytrees: {disp[0]:.2f} ms wall, "
+          f"{disp[1]:.2f} ms CPU", flush=True)
     modes = ("compute_only",) if a.compute_only else ("with_data", "compute_only")
     res = bench(a.config, a.k, a.steps, a.rounds, a.overrides, widths=widths, modes=modes)
     for name, pi in res["programs"].items():

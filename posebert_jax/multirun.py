@@ -4,11 +4,15 @@
     results = train_vmapped([cfg_seed0, cfg_seed1, ...], ["runs/s0", "runs/s1", ...])
     posebert-jax sweep experiments/STUDY.py --vmap 8     # groups a study's points by 8
     python -m posebert_jax.multirun --k 8 --steps 30    # throughput: K vmapped vs K sequential
+    python benchmarks/bench_multirun.py --quick         # the same with machine, matmul peak, FLOPs
 
 K runs that share every shape train as one program whose parameters and optimizer state carry
-a leading (K, ...) axis. Measured on a 2-core CPU with the `lafan` preset, K=8 is *not* faster
-than 8 lone runs (0.6-0.85x the throughput, `python -m posebert_jax.multirun`): use it where
-small models leave the device idle (accelerators), and `sweep --jobs` on such CPUs. What may
+a leading (K, ...) axis. On a CPU core this is *not* faster than K lone runs: with the `lafan`
+preset, K=8 trains at ~0.9x the throughput of 8 sequential runs (CPU time on one core,
+`benchmarks/bench_multirun.py`), because the lone step is already bound by its kernels (XLA's
+FLOPs x8, the same ops, ~1 ms of dispatch in a ~85 ms step), not by overhead, and 8x larger
+activations leave the L2 cache. Use it where small models leave the device idle (accelerators);
+on such CPUs `sweep --jobs` is as good. What may
 differ between the members (`VMAPPABLE`): the seed (init, dropout, data order), the learning
 rate (optimizer updates are linear in it: each member's update is the shared optimizer's update
 times lr_k / lr_0, the same optimizer state layout as a lone run), the masked / translation
