@@ -7,12 +7,12 @@
     python benchmarks/bench_multirun.py --quick         # the same with machine, matmul peak, FLOPs
 
 K runs that share every shape train as one program whose parameters and optimizer state carry
-a leading (K, ...) axis. On a CPU core this is *not* faster than K lone runs: with the `lafan`
-preset, K=8 trains at ~0.9x the throughput of 8 sequential runs (CPU time on one core,
-`benchmarks/bench_multirun.py`), because the lone step is already bound by its kernels (XLA's
-FLOPs x8, the same ops, ~1 ms of dispatch in a ~85 ms step), not by overhead, and 8x larger
-activations leave the L2 cache. Use it where small models leave the device idle (accelerators);
-on such CPUs `sweep --jobs` is as good. What may
+a leading (K, ...) axis. On a CPU core it pays only where the lone step is small: with the
+`lafan` preset (B=32, 512 tokens), K=8 trains at 0.95-1.09x the throughput of 8 sequential runs
+(CPU time on one core, `benchmarks/bench_multirun.py`), because that step is already bound by its
+kernels (XLA's FLOPs x8, the same ops, ~1 ms of dispatch in a 60-70 ms step), not by overhead;
+at B=4 / 8 / 16 per member it is 1.65x / 1.40x / 1.14x. Use it where small models leave the
+device idle (accelerators, small batches); `sweep --jobs` uses a CPU's cores as well. What may
 differ between the members (`VMAPPABLE`): the seed (init, dropout, data order), the learning
 rate (optimizer updates are linear in it: each member's update is the shared optimizer's update
 times lr_k / lr_0, the same optimizer state layout as a lone run), the masked / translation
