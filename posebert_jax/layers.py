@@ -59,7 +59,7 @@ def _dense_fwd(x, kernel, bias, dtype):
 def dense(x, kernel, bias, dtype):
     """x (..., in) @ kernel (in, out) + bias (out,) | None, computed in `dtype` with f32
     accumulation; returns (..., out) in `dtype`. Gradients: dx in x's dtype, dkernel / dbias in
-    their own (f32) dtype, each one row-major GEMM (see the module docstring)."""
+    their own (f32) dtype, each one 2-D GEMM on (N, n) operands (see the module docstring)."""
     return _dense_fwd(x, kernel, bias, dtype)[0]
 
 

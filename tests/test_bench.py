@@ -137,8 +137,8 @@ def test_tiny_bench_run_writes_the_json_schema(tmp_path):
     assert fp32["speedup_vs_nnx_layers"] == pytest.approx(
         fp32["jax_nnx_ms_median"] / fp32["jax_ms_median"], rel=1e-2)
     assert {"jax_fp32", "torch_fp32"} <= set(fp32["peaks_gflops"])
-    assert fp32["jax_fraction_of_peak"] == pytest.approx(
-        fp32["jax_gflops"] / fp32["peaks_gflops"]["jax_fp32"], rel=1e-2)
+    assert fp32["jax_fraction_of_peak"] == pytest.approx(  # stored to 3 decimals
+        fp32["jax_gflops"] / fp32["peaks_gflops"]["jax_fp32"], rel=1e-2, abs=6e-4)
     assert fp32["jax_seq_per_s"] == pytest.approx(4 / (fp32["jax_ms_median"] / 1000), rel=1e-2)
     if bench.bf16_hardware() is None:
         assert "skipped" in recs[1]
