@@ -24,11 +24,26 @@ Measured on a shared 2-core CPU (1200 steps, B=32, T=16; input 48.6 / 11.7, Savi
 | start_filter_sine | 33.5 | 17.2 | 160 |
 | position_loss_small | 29.6 | 17.0 | 74 |
 | gated_filter_small | 28.3 | 17.0 | 80 |
-| noise_conditioning_small (= the lafan preset) | 29.0 | 12.9 | 73 |
-| no_augmentation | 28.7 | 13.2 | 74 |
+| noise_conditioning_small (the lafan preset until session 3) | 29.0 | 12.9 | 73 |
+| no_augmentation (measured before visible_gate) | 28.7 | 13.2 | 74 |
 
 At 1200 steps nothing overfits yet, so augmentation shows no effect here; the demo trains the
 preset for 5000 steps (best validation step near the end, see its report).
+
+visible_gate_small (= the lafan preset since session 3) was measured with
+benchmarks/steps_to_win.py instead (the demo's 5000-step cosine schedule, checkpoints every 250
+steps, the best-by-validation pick a demo stopped there would report; 1 core of a 2-core Xeon):
+
+| steps | noise_conditioning_small: denoise / fill (visible frames) | visible_gate_small |
+|---|---|---|
+| 1250 | 24.6 / 13.2 (7.0) | 23.3 / 9.1 (0.1) |
+| 2000 | 23.2 / 13.3 (7.1) | 21.9 / 8.9 (0.1) |
+| 2750 | 22.5 / 11.8 (5.6) | 21.1 / 8.5 (0.1) |
+| first step beating SG and the input on both tasks | 3500 | 1250 |
+
+The gate keeps clean visible frames within 0.1 mm of their input; the fill task's missing
+frames get worse (28-30 mm against 26-28 at the same steps; slerp 26.0), so slerp still fills
+best overall (7.8).
 """
 # The starting point: the paper's recipe (12.5% average block masking, 0.05 rad noise on every
 # window, 10% random poses, rotation loss only) on a D=256 model that regresses from its input

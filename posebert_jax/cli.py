@@ -259,10 +259,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                      "(default: <cache>/data/lafan)")
     p.add_argument("--cache-dir", default=None, help="download cache (default: "
                                                       "$POSEBERT_JAX_CACHE or ~/.cache/posebert-jax)")
-    p.add_argument("--minutes", type=float, default=10.5,
+    p.add_argument("--minutes", type=float, default=9.5,
                    help="training minutes of both models together; the main model trains first "
                         "with 70%% of them, the cross-clip model gets the rest (default: %(default)s,"
-                        " ~12 min in all on 2 CPU cores without AMX)")
+                        " ~11 min in all on 2 CPU cores without AMX)")
     p.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[],
                    metavar="KEY=VALUE", help="config overrides applied to the lafan preset")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -30,9 +30,11 @@ from posebert_jax.train import train_and_evaluate
 log = logging.getLogger(__name__)
 
 CROSS_CLIP_EXCLUDE = ("test2.bvh",)
-# Training minutes of both models together: with data preparation and evaluation (~1 min) the
-# demo stays within 12 minutes on a 2-core CPU without AMX (~100 GFLOP/s fp32 matmul).
-DEMO_MINUTES = 10.5
+# Training minutes of both models together: with data preparation and evaluation (~1.5 min) the
+# demo stays within 12 minutes on a 2-core CPU without AMX (~100 GFLOP/s fp32 matmul). Measured on
+# one core of the same speed (benchmarks/steps_to_win.py): the lafan preset's main model first
+# beats Savitzky-Golay and the input on both tasks at 1,250 steps; 0.7 * 9.5 min gives it ~2,400.
+DEMO_MINUTES = 9.5
 MAIN_SHARE = 0.7  # of DEMO_MINUTES for the main model, trained first
 
 
