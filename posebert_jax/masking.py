@@ -46,6 +46,9 @@ class MaskConfig:
     noise_std: float = 0.05          # rad, Gaussian rotation vector per joint and frame
     noise_prob: float = 1.0          # probability that a window gets the noise at all (else clean:
                                      # teaches the model to leave clean visible frames alone)
+    noise_std_min: float = 0.0       # > 0: each noisy window draws its std log-uniformly in
+                                     # [noise_std_min, noise_std] (estimators' noise levels vary;
+                                     # a model trained at one level mistakes lower ones for clean)
     random_pose: bool = True
     random_pose_fraction: float = 0.1  # probability that a frame shows another sequence's pose
     joint_perturb: bool = False
@@ -64,9 +67,12 @@ class MaskConfig:
         for f in ("random_pose_fraction", "joint_perturb_fraction", "noise_prob"):
             if not 0.0 <= getattr(self, f) <= 1.0:
                 raise ValueError(f"MaskConfig.{f} must be in [0, 1], got {getattr(self, f)}")
-        for f in ("noise_std", "joint_perturb_std", "keypoint_noise_std"):
+        for f in ("noise_std", "noise_std_min", "joint_perturb_std", "keypoint_noise_std"):
             if getattr(self, f) < 0:
                 raise ValueError(f"MaskConfig.{f} must be >= 0, got {getattr(self, f)}")
+        if self.noise_std_min > self.noise_std:
+            raise ValueError(f"MaskConfig: need noise_std_min <= noise_std, got "
+                             f"{self.noise_std_min} > {self.noise_std}")
 
 
 def sample_mask(rng: np.random.Generator, T: int, lower: float = 0.0, upper: float = 0.25, *,
@@ -205,7 +211,10 @@ def sample_window_perturbation(rng: np.random.Generator, T: int, J: int, num_val
     """
     eps = np.zeros((T, J, 3), np.float32)
     if cfg.noise and cfg.noise_std > 0 and (cfg.noise_prob >= 1.0 or rng.random() < cfg.noise_prob):
-        eps += sample_rotation_noise(rng, (T, J), cfg.noise_std)
+        std = cfg.noise_std
+        if cfg.noise_std_min > 0:   # (drawn only then: default streams stay bit-identical)
+            std = float(np.exp(rng.uniform(np.log(cfg.noise_std_min), np.log(cfg.noise_std))))
+        eps += sample_rotation_noise(rng, (T, J), std)
     if cfg.joint_perturb and cfg.joint_perturb_fraction > 0 and cfg.joint_perturb_std > 0:
         eps += sample_joint_perturbation(rng, (T, J), cfg.joint_perturb_fraction,
                                          cfg.joint_perturb_std)

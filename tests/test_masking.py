@@ -126,3 +126,24 @@ def test_window_perturbation_padding_and_config():
     assert not eps.any() and mask.sum() == 16
     with pytest.raises(ValueError):
         M.MaskConfig(mask_lower=0.5, mask_upper=0.2)
+
+
+def test_noise_std_range_is_log_uniform_per_window_and_default_unchanged():
+    """noise_std_min > 0: each window's noise std is log-uniform in [min, max] (checked through
+    the per-window sample std: its log spreads like a uniform's, quantiles within tolerance);
+    noise_std_min = 0 keeps the fixed std and the same random stream as before the option."""
+    lo, hi, T, J = 0.01, 0.1, 64, 22
+    cfg = M.MaskConfig(mask=False, noise_std=hi, noise_std_min=lo)
+    rng = np.random.default_rng(0)
+    stds = np.array([M.sample_window_perturbation(rng, T, J, T, cfg)[0].std() for _ in range(400)])
+    assert lo * 0.9 < stds.min() and stds.max() < hi * 1.1
+    u = (np.log(stds) - np.log(lo)) / (np.log(hi) - np.log(lo))   # ~U[0, 1] (std of 4224 draws)
+    np.testing.assert_allclose(np.quantile(u, [0.1, 0.25, 0.5, 0.75, 0.9]),
+                               [0.1, 0.25, 0.5, 0.75, 0.9], atol=0.06)
+    # default: fixed std, and the stream equals drawing the noise directly (no extra draw)
+    fixed = M.MaskConfig(mask=False, noise_std=0.05)
+    eps, _ = M.sample_window_perturbation(np.random.default_rng(3), T, J, T, fixed)
+    ref = M.sample_rotation_noise(np.random.default_rng(3), (T, J), 0.05)
+    np.testing.assert_array_equal(eps, ref)
+    with pytest.raises(ValueError, match="noise_std_min"):
+        M.MaskConfig(noise_std=0.05, noise_std_min=0.1)
