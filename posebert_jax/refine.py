@@ -25,9 +25,10 @@ The pipeline (`refine_rotmats`), each step measured in benchmarks/refine_robustn
 5. noise fallback (`RefineOptions.noise_fallback`), by the clip's estimated noise level s
    (`estimate_noise_level`; thresholds chosen on the LAFAN1 val split with a 2000-step model):
    s < 0.006 rad (clean) keeps observed frames as given; around 0.01 rad observed frames get
-   0.25 model + 0.75 SG of the input (a short-trained model is not better than SG there); from
-   0.03 rad on, SG of the model's output (the model removes most noise and outliers, SG the
-   frame-to-frame jitter left); linear ramps between. Missing frames always come from the model.
+   SG of the input (a model trained on 0 / 0.05 rad noise is not better than SG there: its
+   visible-frame gate takes such input for clean); from 0.04 rad on, SG of the model's output
+   (the model removes most noise and outliers, SG the frame-to-frame jitter left); linear ramps
+   between. Missing frames always come from the model.
 """
 from __future__ import annotations
 
@@ -83,9 +84,9 @@ class RefineOptions:
     blend_end: float | None = None    # blend to slerp starts / is complete (None: T/4, T/2)
     noise_fallback: bool = True       # combine with Savitzky-Golay by the estimated noise level:
     keep_below: float = 0.006         #   below: observed frames kept as they are (clean input)
-    blend_below: float = 0.012        #   up to: ramp to 0.25 model + 0.75 SG(input) on observed
-    smooth_above: float = 0.03        #   from:  SG(model output) everywhere (ramped in between)
-    low_noise_sg_weight: float = 0.75
+    blend_below: float = 0.012        #   up to: ramp to SG(input) on observed frames
+    smooth_above: float = 0.04        #   from:  SG(model output) everywhere (ramped in between)
+    low_noise_sg_weight: float = 1.0  #   SG(input)'s share there (the rest: the model)
     batch_size: int = 256
 
 
