@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -35,17 +33,9 @@ import numpy as np
 
 
 def machine() -> dict:
-    model = platform.processor() or "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {"cpu": model, "usable_cores": cores, "jax": jax.__version__,
-            "devices": str(jax.devices()), "load_avg": os.getloadavg()}
+    """bench.machine_info() (CPU model, usable cores, bf16 hardware, jax, load)."""
+    from posebert_jax.bench import machine_info
+    return machine_info()
 
 
 def _best(f, *args, reps: int) -> tuple[float, float]:
@@ -146,8 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     widths = tuple(None if w == "all" else int(w) for w in a.widths)
     t_start = time.perf_counter()
     info = machine()
-    print(f"machine: {info['cpu']}, {info['usable_cores']} usable cores, jax {info['jax']}, "
-          f"load avg {info['load_avg'][0]:.1f}", flush=True)
+    print(f"machine: {info['cpu']}, {info['cores']} usable cores, jax {info['jax']}, "
+          f"load avg {info['load_avg_1min']}", flush=True)
     mm = matmul_rates(a.k, reps=3 if a.quick else 5)
     print("matmul GFLOP/s: " + ", ".join(f"{n} {v:.1f}" for n, v in mm.items()), flush=True)
     disp = dispatch_overhead_ms()
