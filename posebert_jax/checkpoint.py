@@ -303,6 +303,14 @@ def _config_defaults() -> dict:
 
 
 def _check_compatible(folder: Path, saved: dict, current: dict) -> None:
+    diffs = config_differences(saved, current)
+    if diffs:
+        raise CheckpointError(f"{folder}: checkpoint was made by an incompatible config: " + "; ".join(diffs))
+
+
+def config_differences(saved: dict, current: dict) -> list[str]:
+    """What differs between a saved and a current config dict on the keys a resume may not
+    change (`RESUMABLE_CHANGES` excepted), one "key: checkpoint X vs now Y" line each."""
     a, b = _flatten(saved), _flatten(current)
     # A field added to the config after the checkpoint was written is absent from it; new
     # fields default to the old behaviour, so the checkpoint had the default.
@@ -316,5 +324,4 @@ def _check_compatible(folder: Path, saved: dict, current: dict) -> None:
         diffs.append(f"train.steps: checkpoint {a.get('train.steps')!r} vs now "
                      f"{b.get('train.steps')!r} changes the cosine schedule (set optim.decay_steps "
                      f"to train longer with the same schedule)")
-    if diffs:
-        raise CheckpointError(f"{folder}: checkpoint was made by an incompatible config: " + "; ".join(diffs))
+    return diffs

@@ -18,7 +18,8 @@ and `OBJECTIVE` (a result key to minimise).
 Every point runs in its own work dir, `OUT/<point_name(overrides)>`, in a fresh process (so a
 crash, a NaN or an out-of-memory kills that point only): `train_and_evaluate` (which resumes an
 interrupted run exactly from its latest checkpoint) and then the test-split scores, written to
-`sweep_result.json`; a dir holding that file is finished and skipped. The tables go to
+`sweep_result.json`; a dir holding that file is finished and skipped (reported "stale" and left
+alone when the study now resolves to another config, e.g. after a preset changed). The tables go to
 `OUT/results.md` and `OUT/results.csv`, the plot to `OUT/results.png`.
 """
 from __future__ import annotations
@@ -300,13 +301,41 @@ def trained_to_the_end(workdir: Path) -> bool:
         return False
 
 
+def stale_reason(study: Study, point: dict, workdir: Path, extra: list[str] = ()) -> str:
+    """'' when a finished point's saved config.json is what the study resolves to now (on the
+    keys a resume may not change), else those differences: its result was made by another recipe
+    (e.g. the preset changed since), so skipping it would mix recipes in one table."""
+    saved = workdir / "config.json"
+    if not saved.exists():
+        return ""
+    from posebert_jax.checkpoint import config_differences
+    from posebert_jax.config import apply_overrides, load_config, to_dict
+    from posebert_jax.store import MotionStore
+    from posebert_jax.train import resolve_model_config
+    cfg = apply_overrides(load_config(study.base), point_overrides(study, point, extra))
+    try:  # the saved config holds the model sizes resolved from the store, as training does
+        store = MotionStore.open(cfg.data.store)
+    except Exception:  # noqa: BLE001 -- no store here (e.g. aggregating elsewhere): cannot tell
+        return ""
+    cfg = dataclasses.replace(cfg, model=resolve_model_config(cfg, store))
+    diffs = config_differences(json.loads(saved.read_text()), to_dict(cfg))
+    return "; ".join(diffs)
+
+
+def _finished_status(study: Study, point: dict, workdir: Path, extra: list[str]) -> "PointStatus":
+    why = stale_reason(study, point, workdir, extra)
+    return PointStatus(workdir.name, point, workdir, "stale" if why else "skipped",
+                       error=f"finished under another config ({why}); move {workdir} away to "
+                             f"retrain it" if why else "")
+
+
 # ---------------------------------------------------------------------------- the runner
 @dataclasses.dataclass
 class PointStatus:
     name: str
     point: dict
     workdir: Path
-    status: str             # "done" | "skipped" | "failed" | "pending"
+    status: str             # "done" | "skipped" | "stale" | "failed" | "pending"
     seconds: float = 0.0
     error: str = ""
 
@@ -345,7 +374,8 @@ def run_study(study: Study, out: str | Path, *, jobs: int = 1, extra: list[str] 
               env: dict | None = None) -> list[PointStatus]:
     """Runs every unfinished point of `study` under `out`, `jobs` processes at a time.
 
-    Finished points (sweep_result.json present) are skipped; interrupted ones resume from their
+    Finished points (sweep_result.json present) are skipped, or reported "stale" and left alone
+    when their saved config differs from what the study resolves to now (`stale_reason`); interrupted ones resume from their
     checkpoints; a failing point is reported in the returned list and the others go on.
     """
     from tqdm.auto import tqdm
@@ -358,7 +388,7 @@ def run_study(study: Study, out: str | Path, *, jobs: int = 1, extra: list[str] 
             continue
         wd = out / name
         if (wd / RESULT_FILE).exists():
-            statuses[name] = PointStatus(name, p, wd, "skipped")
+            statuses[name] = _finished_status(study, p, wd, list(extra))
         else:
             todo.append((p, wd))
     bar = tqdm(total=len(todo), disable=not progress, desc=f"sweep {study.name}", unit="point")
@@ -426,7 +456,7 @@ def run_study_vmapped(study: Study, out: str | Path, *, k: int, extra: list[str]
         if only and name not in only and study.label(p) not in only:
             continue
         if (out / name / RESULT_FILE).exists():
-            statuses[name] = PointStatus(name, p, out / name, "skipped")
+            statuses[name] = _finished_status(study, p, out / name, list(extra))
         else:
             todo.append(p)
     groups = vmap_groups(study, todo, k, list(extra))
@@ -835,13 +865,13 @@ def main(args) -> int:
         else:
             statuses = run_study(study, out, jobs=args.jobs, extra=extra, only=args.only,
                                  progress=not args.no_progress)
-        failed = [s for s in statuses if s.status == "failed"]
+        failed = [s for s in statuses if s.status in ("failed", "stale")]
     rows = collect_results(study, out, score_missing=True)
     paths = write_tables(study, rows, out)
     print(paths["markdown"].read_text())
     print("wrote " + ", ".join(str(p) for p in paths.values()))
     for s in failed:
-        print(f"FAILED {s.name}: {s.error}", file=sys.stderr)
+        print(f"{s.status.upper()} {s.name}: {s.error}", file=sys.stderr)
     return 1 if failed else 0
 
 

@@ -331,3 +331,30 @@ def test_optuna_pruner_kills_a_bad_trial_and_the_runner_reports_it(store_path, t
     assert max(steps) < 100000
     summary = sweep.search_summary(ost)
     assert "trial 0: PRUNED pruned at step 3" in summary and summary.endswith("1 trials: 1 pruned")
+
+
+def test_a_point_finished_under_another_recipe_is_reported_stale_not_skipped(store_path, tmp_path):
+    """A finished point whose saved config differs from what the study now resolves to (here the
+    study's noise changed after it ran, as when a preset changes) is reported "stale" with the
+    differing key and left untouched; with the same config it is "skipped"."""
+    import dataclasses
+
+    from posebert_jax.config import save_config
+    from posebert_jax.store import MotionStore
+    from posebert_jax.train import resolve_model_config
+    point = {"model.depth": 1}
+    study = sweep.load_study(_write_study(tmp_path / "s.py", store_path, [point]))
+    out = tmp_path / "out"
+    wd = out / sweep.point_name(point)
+    cfg = apply_overrides(load_config("tiny"), sweep.point_overrides(study, point))
+    cfg = dataclasses.replace(cfg, model=resolve_model_config(cfg, MotionStore.open(store_path)))
+    _fake_result(wd, point, 30.0, 10.0, 4.0)
+    save_config(cfg, wd / "config.json")
+    before = {p.name: p.read_bytes() for p in wd.iterdir()}
+    st = sweep.run_study(study, out, progress=False)
+    assert [(s.status, s.error) for s in st] == [("skipped", "")]
+    changed = sweep.load_study(_write_study(tmp_path / "s2.py", store_path, [point],
+                                            fixed={"mask.noise_std": 0.1}))
+    st = sweep.run_study(changed, out, progress=False)
+    assert st[0].status == "stale" and "mask.noise_std" in st[0].error and "0.1" in st[0].error
+    assert {p.name: p.read_bytes() for p in wd.iterdir()} == before   # nothing rewritten
