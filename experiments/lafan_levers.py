@@ -47,9 +47,10 @@ best overall (7.8).
 """
 # The starting point: the paper's recipe (12.5% average block masking, 0.05 rad noise on every
 # window, 10% random poses, rotation loss only) on a D=256 model that regresses from its input
-# (the measured lever), masked frames copied from the nearest visible one.
+# (the measured lever), masked frames copied from the nearest visible one. The preset's later
+# levers are switched off here explicitly (the variants below add them back one by one).
 PAPER_FROM_INPUT = ["model.dim=256", "model.num_heads=4", "model.head_dim=64", "model.mlp_dim=512",
-                    "model.init_fill='nearest'", "model.start_filter=0",
+                    "model.init_fill='nearest'", "model.start_filter=0", "model.visible_gate=False",
                     "mask.random_pose=True", "mask.noise_prob=1.0", "mask.mask_upper=0.25",
                     "train.position_weight=0.0"]
 NO_RANDOM_POSES = PAPER_FROM_INPUT + ["mask.random_pose=False"]
