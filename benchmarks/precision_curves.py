@@ -27,21 +27,6 @@ from posebert_jax.store import MotionStore
 from posebert_jax.train import Trainer, resolve_model_config
 
 
-def synthetic_store(path: Path, J: int, split: str) -> Path:
-    from posebert_jax.np_rotations import rotvec_to_rotmat
-    from posebert_jax.store import write_store
-    rng = np.random.default_rng(0)
-
-    def seq(n, k, s):
-        t = np.arange(n)[:, None, None]
-        rv = 0.5 * np.sin(rng.uniform(0.02, 0.2, (1, J, 3)) * t + rng.normal(size=(1, J, 3)))
-        return dict(name=f"s{k}", split=s, clip=f"s{k}.bvh", rotmats=rotvec_to_rotmat(rv),
-                    root_translation=np.cumsum(rng.normal(0, 0.01, (n, 3)), 0))
-
-    return write_store(path, name="curves", skeleton=bench.chain_skeleton(J), fps=30,
-                       sequences=[seq(4000, 0, split), seq(1000, 1, "val")], source="synthetic")
-
-
 def curve(cfg, store, steps: int, dropout_seed: int) -> tuple[np.ndarray, float]:
     model_cfg = resolve_model_config(cfg, store)
     cfg = dataclasses.replace(cfg, model=model_cfg)
@@ -72,8 +57,9 @@ def main():
     a = ap.parse_args()
     base = apply_overrides(load_config(a.preset), [f"train.steps={a.steps}"])
     with tempfile.TemporaryDirectory() as d:
-        store = MotionStore.open(a.store or synthetic_store(Path(d) / "s", base.model.num_joints,
-                                                             base.data.train_split))
+        store = MotionStore.open(a.store or bench.synthetic_store(
+            Path(d) / "s", base.model.num_joints, base.data.train_split, name="curves",
+            lengths=(4000, 1000)))
         runs = {}
         for name, prec, seed in (("fp32", "fp32", 0), ("bf16", "bf16", 0), ("fp32_seed1", "fp32", 1)):
             cfg = apply_overrides(base, [f"train.precision={prec}"])

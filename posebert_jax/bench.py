@@ -314,15 +314,12 @@ def bench_case(preset: str, size: str, precision: str, *, steps: int, warmup: in
 
 
 # ----------------------------------------------------------------------------- extras
-def bench_data_pipeline(preset: str, B: int, T: int, batches: int = 20) -> float:
-    """Windows/s of the training pipeline (the preset's data/mask/augment config) on a synthetic
-    store of the preset's skeleton size (written to a temporary folder)."""
-    from posebert_jax.config import load_config
-    from posebert_jax.data import make_train_dataset
+def synthetic_store(path: Path, J: int, train_split: str, *, name: str = "bench",
+                    lengths: tuple[int, int] = (3000, 2000)) -> Path:
+    """A store of two smooth random J-joint sequences (train_split, then "val") on
+    `chain_skeleton(J)`, for benchmarks that need data but no real clips."""
     from posebert_jax.np_rotations import rotvec_to_rotmat
-    from posebert_jax.store import MotionStore, write_store
-    cfg = load_config(preset)
-    J = cfg.model.num_joints
+    from posebert_jax.store import write_store
     rng = np.random.default_rng(0)
 
     def seq(n, k, split):
@@ -331,10 +328,20 @@ def bench_data_pipeline(preset: str, B: int, T: int, batches: int = 20) -> float
         return dict(name=f"s{k}", split=split, clip=f"s{k}.bvh", rotmats=rotvec_to_rotmat(rv),
                     root_translation=np.cumsum(rng.normal(0, 0.01, (n, 3)), 0))
 
+    return write_store(path, name=name, skeleton=chain_skeleton(J), fps=30, source="synthetic",
+                       sequences=[seq(lengths[0], 0, train_split), seq(lengths[1], 1, "val")])
+
+
+def bench_data_pipeline(preset: str, B: int, T: int, batches: int = 20) -> float:
+    """Windows/s of the training pipeline (the preset's data/mask/augment config) on a synthetic
+    store of the preset's skeleton size (written to a temporary folder)."""
+    from posebert_jax.config import load_config
+    from posebert_jax.data import make_train_dataset
+    from posebert_jax.store import MotionStore
+    cfg = load_config(preset)
+    J = cfg.model.num_joints
     with tempfile.TemporaryDirectory() as d:
-        path = write_store(Path(d) / "store", name="bench", skeleton=chain_skeleton(J), fps=30,
-                           sequences=[seq(3000, 0, cfg.data.train_split), seq(2000, 1, "val")],
-                           source="synthetic")
+        path = synthetic_store(Path(d) / "store", J, cfg.data.train_split, name="bench")
         store = MotionStore.open(path)
         ds = make_train_dataset(store, cfg.data.train_split, window=T, batch_size=B, seed=0,
                                 data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=cfg.augment)
