@@ -23,12 +23,14 @@ def loss(w, x):
     return jnp.sum(x)
 f = jax.jit(jax.grad(loss))
 w, x = jnp.full((512, 512), 0.01, jnp.float32), jnp.ones((2048, 512), jnp.float32)
-for _ in range(3):
-    jax.block_until_ready(f(w, x))
-r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for _ in range(5):
     jax.block_until_ready(f(w, x))
-print(posebert_jax.KEEP_HEAP, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0) / 5)
+per_call = []
+for _ in range(15):
+    r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    jax.block_until_ready(f(w, x))
+    per_call.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)
+print(posebert_jax.KEEP_HEAP, sorted(per_call)[len(per_call) // 2])
 """
 
 
@@ -43,8 +45,9 @@ def test_freed_temporaries_are_reused_not_faulted_in_again():
     on, faults_on = _faults_per_call("1")
     off, faults_off = _faults_per_call("0")
     assert on and not off
-    # off: the block is mapped afresh every call (thousands of pages); on: (almost) nothing
+    # median faults of one call. off: the block is mapped afresh every call (~14,000 pages);
+    # on: none. (With the setting on, an odd call on 2+ cores still faults a whole block in:
+    # another thread's allocation landed where the block was and the heap's top grows once;
+    # measured up to 3 calls in 40 here under load, 2 in 5 on CI, hence the median, not the mean.)
     assert faults_off > 5000, faults_off
-    # (on 2+ cores a run sometimes still faults ~15% of the block in: XLA's worker threads
-    # grow the shared heap's top once more; 1 core measured 0 faults)
-    assert faults_on < 0.3 * faults_off, (faults_on, faults_off)
+    assert faults_on < 0.1 * faults_off, (faults_on, faults_off)
