@@ -42,6 +42,11 @@ class MaskConfig:
     mask_blocks: bool = True         # masked frames come in contiguous blocks
     block_min: int = 2               # block lengths drawn uniformly in [block_min, block_max]
     block_max: int = 8
+    tail_prob: float = 0.0           # probability that a window also loses its last k frames,
+                                     # k uniform in [block_min, block_max] (at least one frame
+                                     # stays visible): a future to predict. Random blocks reach
+                                     # the window's end only by chance (1 window in ~10 for
+                                     # lafan_long), so future prediction is otherwise rare
     noise: bool = True
     noise_std: float = 0.05          # rad, Gaussian rotation vector per joint and frame
     noise_prob: float = 1.0          # probability that a window gets the noise at all (else clean:
@@ -64,7 +69,7 @@ class MaskConfig:
         if not 1 <= self.block_min <= self.block_max:
             raise ValueError(f"MaskConfig: need 1 <= block_min <= block_max, got "
                              f"{self.block_min}, {self.block_max}")
-        for f in ("random_pose_fraction", "joint_perturb_fraction", "noise_prob"):
+        for f in ("random_pose_fraction", "joint_perturb_fraction", "noise_prob", "tail_prob"):
             if not 0.0 <= getattr(self, f) <= 1.0:
                 raise ValueError(f"MaskConfig.{f} must be in [0, 1], got {getattr(self, f)}")
         for f in ("noise_std", "noise_std_min", "joint_perturb_std", "keypoint_noise_std"):
@@ -206,7 +211,7 @@ def sample_window_perturbation(rng: np.random.Generator, T: int, J: int, num_val
 
     Returns (eps (T, J, 3) float32 axis-angle: Gaussian noise plus the sparse random-joint
     perturbation, whichever are on; mask (T,) float32 drawn over the first ``num_valid`` real
-    frames, 0 on the padding). The pipeline applies ``R @ exp(eps)`` vectorised over the batch
+    frames, 0 on the padding; with ``tail_prob`` its last frames masked too). The pipeline applies ``R @ exp(eps)`` vectorised over the batch
     (`apply_rotation_noise`).
     """
     eps = np.zeros((T, J, 3), np.float32)
@@ -223,6 +228,10 @@ def sample_window_perturbation(rng: np.random.Generator, T: int, J: int, num_val
         mask[:num_valid] = sample_mask(rng, num_valid, cfg.mask_lower, cfg.mask_upper,
                                        blocks=cfg.mask_blocks,
                                        block_len=(cfg.block_min, cfg.block_max))
+        # (drawn only when on: default streams stay bit-identical)
+        if cfg.tail_prob > 0 and num_valid > 1 and rng.random() < cfg.tail_prob:
+            k = min(int(rng.integers(cfg.block_min, cfg.block_max + 1)), num_valid - 1)
+            mask[num_valid - k:num_valid] = 0.0
     else:
         mask[:num_valid] = 1.0
     return eps, mask

@@ -147,3 +147,35 @@ def test_noise_std_range_is_log_uniform_per_window_and_default_unchanged():
     np.testing.assert_array_equal(eps, ref)
     with pytest.raises(ValueError, match="noise_std_min"):
         M.MaskConfig(noise_std=0.05, noise_std_min=0.1)
+
+
+def test_tail_masking_hides_the_window_end_at_its_rate_and_default_unchanged():
+    """tail_prob: that fraction of windows ends in a masked run of block_min..block_max frames
+    (cut to leave one visible frame); its length is uniform; the padding stays 0; tail_prob = 0
+    draws nothing more (the default stream is unchanged)."""
+    T, J, valid = 48, 3, 40
+    cfg = M.MaskConfig(noise=False, mask_upper=0.0, tail_prob=0.3, block_min=2, block_max=32)
+    rng = np.random.default_rng(0)
+    tails = []
+    for _ in range(2000):
+        _, m = M.sample_window_perturbation(rng, T, J, valid, cfg)
+        assert not m[valid:].any() and m[0] == 1.0
+        k = valid - int(np.flatnonzero(m[:valid])[-1]) - 1   # masked frames at the end
+        assert m[:valid - k].all()                            # mask_upper 0: nothing else hidden
+        tails.append(k)
+    tails = np.array(tails)
+    assert abs(np.mean(tails > 0) - 0.3) < 0.04
+    hit = tails[tails > 0]
+    assert hit.min() >= 2 and hit.max() <= 32
+    np.testing.assert_allclose(np.mean(hit), 17.0, atol=1.5)   # U{2..32}: mean 17
+    # a 3-frame window with a tail of up to 32: one frame stays visible
+    short = [M.sample_window_perturbation(rng, 8, J, 3, cfg)[1] for _ in range(200)]
+    assert all(m[0] == 1.0 and not m[3:].any() for m in short)
+    assert any(m[1:3].sum() == 0 for m in short)
+    # default: the same stream as the plain block mask (no extra draw)
+    plain = M.MaskConfig(noise=False)
+    _, m0 = M.sample_window_perturbation(np.random.default_rng(5), T, J, valid, plain)
+    ref = M.sample_mask(np.random.default_rng(5), valid, 0.0, 0.25, blocks=True, block_len=(2, 8))
+    np.testing.assert_array_equal(m0[:valid], ref)
+    with pytest.raises(ValueError, match="tail_prob"):
+        M.MaskConfig(tail_prob=1.5)
