@@ -404,15 +404,16 @@ def evaluate_workdir(workdir, *, store=None, splits=("test",), tasks=(DENOISE, F
     return out
 
 
-def format_table(results: dict) -> str:
+def format_table(results: dict, extra=()) -> str:
     """A Markdown table (MPJPE mm of every method, PoseBERT PA-MPJPE and accel) of every
-    denoise / fill result in `results` (other entries are skipped)."""
+    denoise / fill result in `results` (other entries are skipped); `extra`: the labels of
+    compared models (`evaluate --compare`), a column each after PoseBERT's."""
     nan = float("nan")
     names = {"input": "input", "slerp": "slerp fill", "savgol": "Savitzky-Golay",
              "median": "median", "posebert": "PoseBERT"}
     rows = {k: r for k, r in results.items() if isinstance(r, dict) and "input" in r}
-    cols = [m for m in METHODS if any(m in r for r in rows.values())]
-    lines = ["| task | frames | " + " | ".join(f"{names[m]} MPJPE" for m in cols)
+    cols = [m for m in tuple(METHODS) + tuple(extra) if any(m in r for r in rows.values())]
+    lines = ["| task | frames | " + " | ".join(f"{names.get(m, m)} MPJPE" for m in cols)
              + " | PoseBERT PA-MPJPE | PoseBERT accel |",
              "|---|---|" + "---|" * (len(cols) + 2)]
     for key, r in rows.items():

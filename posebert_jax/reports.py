@@ -26,6 +26,23 @@ METHOD_STYLE = {  # label, colour, line style
     "no_velocity": ("no velocity", "C3", ":"), "velocity": ("constant velocity", "C1", "-."),
     "interp": ("Interpolation", "C2", "--"), "zero_vel": ("Zero-Velocity", "C3", ":"),
 }
+_EXTRA_COLOURS = ("C5", "C6", "C8", "C9", "C7")
+
+
+def style(method: str, extra=()) -> tuple[str, str, str]:
+    """(label, colour, line style) of a method; a compared model (one of `extra`, the labels
+    `tasks.merge_compared` added) gets its label, a colour of its own and a solid line."""
+    if method in METHOD_STYLE:
+        return METHOD_STYLE[method]
+    i = list(extra).index(method) if method in extra else 0
+    return method, _EXTRA_COLOURS[i % len(_EXTRA_COLOURS)], "-"
+
+
+def compared_labels(res: dict) -> tuple[str, ...]:
+    """The labels of the models compared beside PoseBERT (`evaluate --compare`)."""
+    return tuple(c["label"] for c in res.get("compared", []))
+
+
 # Harvey et al. 2020, official LAFAN1 test split (subject 5): L2P of the naive baselines.
 PUBLISHED_L2P = {"interp": {5: 0.37, 15: 1.25, 30: 2.32}, "zero_vel": {5: 1.52, 15: 3.69, 30: 6.60}}
 
@@ -88,9 +105,9 @@ def goals(res: dict) -> dict:
 # markdown
 
 
-def drop_table(rows) -> str:
-    cols = ("nearest", "slerp", "savgol", "median", "posebert")
-    lines = ["| dropped | " + " | ".join(METHOD_STYLE[c][0] for c in cols) + " | PoseBERT gain | "
+def drop_table(rows, extra=()) -> str:
+    cols = ("nearest", "slerp", "savgol", "median", "posebert") + tuple(extra)
+    lines = ["| dropped | " + " | ".join(style(c, extra)[0] for c in cols) + " | PoseBERT gain | "
              "best |", "|---|" + "---|" * (len(cols) + 2)]
     for r in rows:
         vals = {c: r.get(c) for c in cols}
@@ -98,31 +115,31 @@ def drop_table(rows) -> str:
         gain = (r.get("gain") or {}).get("posebert")
         lines.append(f"| {r['rate']:.0%} | " + " | ".join(_f(vals[c]) for c in cols)
                      + f" | {'n/m' if gain is None else f'{100 * gain:+.0f}%'} | "
-                       f"{METHOD_STYLE[best][0]} |")
+                       f"{style(best, extra)[0]} |")
     return "\n".join(lines)
 
 
-def future_table(rows) -> str:
-    cols = ("no_velocity", "velocity", "posebert")
-    lines = ["| horizon (frames) | " + " | ".join(METHOD_STYLE[c][0] for c in cols) + " |",
+def future_table(rows, extra=()) -> str:
+    cols = ("no_velocity", "velocity", "posebert") + tuple(extra)
+    lines = ["| horizon (frames) | " + " | ".join(style(c, extra)[0] for c in cols) + " |",
              "|---|" + "---|" * len(cols)]
     for r in rows:
         lines.append(f"| {r['horizon']} | " + " | ".join(_f(r.get(c)) for c in cols) + " |")
     return "\n".join(lines)
 
 
-def inbetween_table(rows) -> str:
+def inbetween_table(rows, extra=()) -> str:
     lengths = [r["length"] for r in rows]
     head = ("| method | " + " | ".join(f"L2Q {n}" for n in lengths) + " | "
             + " | ".join(f"L2P {n}" for n in lengths) + " | "
             + " | ".join(f"NPSS {n}" for n in lengths) + " | "
             + " | ".join(f"MPJPE {n} (mm)" for n in lengths) + " |")
     lines = [head, "|---|" + "---|" * (4 * len(lengths))]
-    for m in ("zero_vel", "interp", "posebert"):
+    for m in ("zero_vel", "interp", "posebert") + tuple(extra):
         cells = []
         for key, nd in (("l2q", 2), ("l2p", 2), ("npss", 4), ("mpjpe", 1)):
             cells += [_f((r.get(m) or {}).get(key), nd) for r in rows]
-        lines.append(f"| {METHOD_STYLE[m][0]} | " + " | ".join(cells) + " |")
+        lines.append(f"| {style(m, extra)[0]} | " + " | ".join(cells) + " |")
     for m in ("zero_vel", "interp"):
         pub = PUBLISHED_L2P[m]
         cells = ["" for _ in lengths] + [_f(pub.get(n), 2) if n in pub else "" for n in lengths] \
@@ -142,6 +159,12 @@ def markdown(res: dict, title: str = "PoseBERT evaluation") -> str:
                 f"{' (camera-centric)' if m['camera'] else ''}. Split {res.get('split')!r} "
                 f"({res.get('num_frames')} frames). Errors: MPJPE in mm on forward-kinematics "
                 "joint positions with the root at the origin; n/m = not measurable.", ""]
+    extra = compared_labels(res)
+    if extra:
+        out += ["Compared beside PoseBERT, on the same inputs: " + "; ".join(
+            f"{c['label']} = {c['source']}" + (f" (window T={c['model']['window']})"
+                                               if c.get("model") else "")
+            for c in res["compared"]) + ".", ""]
     g = goals(res)
     if g:
         out += ["## Goals", "", "| goal | met | detail |", "|---|---|---|"]
@@ -151,17 +174,17 @@ def markdown(res: dict, title: str = "PoseBERT evaluation") -> str:
     tbl = {k: res[k] for k in ("denoise", "fill") if k in res}
     tbl.update({k: v for k, v in res.items() if k.endswith(("_denoise", "_fill")) and isinstance(v, dict)})
     if tbl:
-        out += ["## Denoising and filling (whole sequences)", "", format_table(tbl), "",
+        out += ["## Denoising and filling (whole sequences)", "", format_table(tbl, extra), "",
                 "denoise: N(0, 0.05 rad) on every joint's axis-angle; fill: 30% of the frames "
                 "dropped in blocks of 1-8, no noise.", ""]
     if res.get("drop_curve"):
         out += ["## Frame-drop curve (noise 0.05 rad, frames dropped at random)", "",
-                drop_table(res["drop_curve"]), "", "![drop](drop_curve.png)", ""]
+                drop_table(res["drop_curve"], extra), "", "![drop](drop_curve.png)", ""]
     for key, what in (("future", "noisy (0.05 rad) observations"), ("future_clean", "clean observations")):
         if res.get(key):
             info = res.get(f"{key}_info", {})
             out += [f"## Future prediction from {info.get('observed', '?')} {what}", "",
-                    future_table(res[key]), "",
+                    future_table(res[key], extra), "",
                     f"MPJPE (mm) of the h-th predicted frame over {info.get('windows', '?')} "
                     f"windows. Not measurable with this model's window: "
                     f"{info.get('not_measurable') or 'none'}.", ""]
@@ -170,7 +193,7 @@ def markdown(res: dict, title: str = "PoseBERT evaluation") -> str:
     if res.get("inbetween"):
         info = res.get("inbetween_info", {})
         out += ["## In-betweening (LAFAN1 benchmark protocol, our test split)", "",
-                inbetween_table(res["inbetween"]), "",
+                inbetween_table(res["inbetween"], extra), "",
                 f"{info.get('windows', '?')} windows; {info.get('protocol', '')}. The published "
                 "rows are on the official split (subject 5, thousands of windows), ours on our "
                 "test split: compare ratios, not values. Not measurable with this model's window: "
@@ -198,15 +221,15 @@ def _plt():
     return plt
 
 
-def plot_drop_curve(rows, path) -> None:
+def plot_drop_curve(rows, path, extra=()) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 4))
     rates = [100 * r["rate"] for r in rows]
-    for m in ("nearest", "slerp", "savgol", "median", "posebert"):
+    for m in ("nearest", "slerp", "savgol", "median", "posebert") + tuple(extra):
         ys = [r.get(m) for r in rows]
         if all(y is None for y in ys):
             continue
-        label, c, ls = METHOD_STYLE[m]
+        label, c, ls = style(m, extra)
         ax.plot(rates, [np.nan if y is None else y for y in ys], ls, color=c, marker="o", ms=3,
                 lw=2.2 if m == "posebert" else 1.4, label=label)
     ax.set_xlabel("frames dropped (%)")
@@ -219,7 +242,7 @@ def plot_drop_curve(rows, path) -> None:
     plt.close(fig)
 
 
-def plot_future(noisy, clean, path) -> None:
+def plot_future(noisy, clean, path, extra=()) -> None:
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), sharey=True)
     for ax, rows, what in ((axes[0], noisy, "noisy observations"), (axes[1], clean, "clean observations")):
@@ -227,11 +250,11 @@ def plot_future(noisy, clean, path) -> None:
             ax.set_visible(False)
             continue
         hs = [r["horizon"] for r in rows]
-        for m in ("no_velocity", "velocity", "posebert"):
+        for m in ("no_velocity", "velocity", "posebert") + tuple(extra):
             ys = [np.nan if r.get(m) is None else r[m] for r in rows]
             if np.all(np.isnan(ys)):
                 continue
-            label, c, ls = METHOD_STYLE[m]
+            label, c, ls = style(m, extra)
             ax.plot(hs, ys, ls, color=c, marker="o", lw=2.2 if m == "posebert" else 1.4, label=label)
         ax.set_xlabel("horizon (frames, 30 fps)")
         ax.set_yscale("log")  # constant velocity blows up: a log axis keeps the others apart
@@ -252,7 +275,7 @@ def plot_future(noisy, clean, path) -> None:
     plt.close(fig)
 
 
-def plot_per_frame(example, path) -> None:
+def plot_per_frame(example, path, extra=()) -> None:
     plt = _plt()
     pf = example["per_frame"]
     fig, ax = plt.subplots(figsize=(9, 3.6))
@@ -261,7 +284,7 @@ def plot_per_frame(example, path) -> None:
     for t in np.flatnonzero(mask == 0):
         ax.axvspan(t - 0.5, t + 0.5, color="0.88", lw=0)
     for m, ys in pf["mpjpe"].items():
-        label, c, ls = METHOD_STYLE[m]
+        label, c, ls = style(m, extra)
         ax.plot(np.arange(n), ys, ls, color=c, lw=1.6 if m == "posebert" else 1.0, label=label)
     ax.set_xlim(0, n - 1)
     ax.set_xlabel("frame (30 fps); grey = dropped frames")
@@ -341,12 +364,13 @@ def write_report(res: dict, out_dir, *, title: str = "PoseBERT evaluation", forc
     if example is not None:
         data["per_frame_example"] = example["per_frame"]
     _write_text(out / "report.json", json.dumps(data, indent=2, default=_json_default) + "\n")
+    extra = compared_labels(data)
     if data.get("drop_curve"):
-        plot_drop_curve(data["drop_curve"], out / "drop_curve.png")
+        plot_drop_curve(data["drop_curve"], out / "drop_curve.png", extra)
     if data.get("future") or data.get("future_clean"):
-        plot_future(data.get("future"), data.get("future_clean"), out / "future.png")
+        plot_future(data.get("future"), data.get("future_clean"), out / "future.png", extra)
     if example is not None:
-        plot_per_frame(example, out / "per_frame.png")
+        plot_per_frame(example, out / "per_frame.png", extra)
         plot_skeleton_strip(example, out / "skeleton_strip.png", up_axis=up_axis)
     _write_text(out / "report.md", markdown(data, title) + "\n")
     return out / "report.md"

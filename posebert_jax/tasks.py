@@ -406,6 +406,66 @@ def run_tasks(model: SequenceModel | None, store, *, tasks=TASKS, split: str = "
     return out
 
 
+# names a compared model cannot take: the baselines' and the rows' own keys
+RESERVED_LABELS = frozenset({"posebert", "input", "nearest", "slerp", "savgol", "median",
+                             "no_velocity", "velocity", "interp", "zero_vel", "rate", "gain",
+                             "horizon", "length", "num_frames", "task", "vertices"})
+
+
+def check_label(label: str) -> str:
+    """A compared model's column name: letters, digits, '_' or '-', not a reserved key."""
+    import re
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_-]{0,31}", label or "") or label in RESERVED_LABELS:
+        raise ValueError(f"compared model label {label!r}: use 1-32 letters, digits, '_' or '-' "
+                         f"starting with a letter, none of {', '.join(sorted(RESERVED_LABELS))}")
+    return label
+
+
+def merge_compared(res: dict, other: dict, label: str, *, source: str = "") -> dict:
+    """Adds a second model's `run_tasks` results (same store, split and tasks) to `res` as the
+    method `label` beside PoseBERT, in place: every row of drop_curve / future / future_clean /
+    inbetween, the denoise / fill entries, MPVPE and the per-frame example. The baselines of
+    both are the same draws (same seeds); a mismatch (another store or split, other rates or
+    horizons) is an error, not a silently misaligned table. Returns `res`."""
+    check_label(label)
+    if label in {c["label"] for c in res.get("compared", [])}:
+        raise ValueError(f"compared model label {label!r} is used twice")
+
+    def same(a, b, what):
+        if a != b:
+            raise ValueError(f"compared model {label!r} ({source}): its {what} {b!r} differs from "
+                             f"the main model's {a!r}; evaluate both on the same store and split")
+
+    same(res.get("split"), other.get("split"), "split")
+    same(res.get("num_frames"), other.get("num_frames"), "number of frames")
+    for key, ref, base in (("drop_curve", "rate", "nearest"), ("future", "horizon", "no_velocity"),
+                           ("future_clean", "horizon", "no_velocity"), ("inbetween", "length", "interp")):
+        if key not in res:
+            continue
+        rows, orows = res[key], other.get(key) or []
+        same([r[ref] for r in rows], [r[ref] for r in orows], f"{key} {ref}s")
+        for r, o in zip(rows, orows):
+            if not np.allclose(np.asarray(_leaves(r[base]), float), np.asarray(_leaves(o[base]), float),
+                               rtol=1e-6, equal_nan=True):
+                same(r[base], o[base], f"{key} {base} baseline at {ref} {r[ref]}")
+            r[label] = o.get("posebert")
+            if "gain" in r:
+                r["gain"][label] = (o.get("gain") or {}).get("posebert")
+    for key in [k for k in res if k in ("denoise", "fill", "mpvpe") or k.endswith(("_denoise", "_fill"))]:
+        if isinstance(res[key], dict) and isinstance(other.get(key), dict) and "posebert" in other[key]:
+            res[key][label] = other[key]["posebert"]
+    ex, oex = res.get("_plot"), other.get("_plot")
+    if ex is not None and oex is not None and "posebert" in oex["per_frame"]["mpjpe"]:
+        ex["per_frame"]["mpjpe"][label] = oex["per_frame"]["mpjpe"]["posebert"]
+    res.setdefault("compared", []).append({"label": label, "source": source,
+                                           "model": other.get("model")})
+    return res
+
+
+def _leaves(x):
+    return [x[k] for k in sorted(x)] if isinstance(x, dict) else [x]
+
+
 def inbetween_goal(rows) -> dict:
     """The issue's goal: PoseBERT's L2P at 15 and 30 frames <= 0.45 x Interpolation's."""
     res = {}
@@ -416,7 +476,7 @@ def inbetween_goal(rows) -> dict:
     return res
 
 
-__all__ = ["TASKS", "drop_curve", "future", "inbetween", "mpvpe", "run_tasks",
+__all__ = ["TASKS", "drop_curve", "future", "inbetween", "mpvpe", "run_tasks", "merge_compared",
            "canonicalise_windows", "lafan_windows", "lafan_position_stats", "yaw_to_x",
            "per_frame_example", "inbetween_goal", "clip_windows"]
 
@@ -442,6 +502,11 @@ def add_evaluate_arguments(p) -> None:
                    help="observed frames for future prediction (default: %(default)s)")
     p.add_argument("--horizons", type=int, nargs="+", default=list(FUTURE_HORIZONS),
                    help="future horizons in frames (default: %(default)s)")
+    p.add_argument("--compare", nargs="+", default=[], metavar="[LABEL=]RUN",
+                   help="other trained run folders (e.g. a model.arch=bigru run) evaluated on "
+                        "the same store, split and draws; each becomes a column beside PoseBERT "
+                        "in every table and plot (LABEL default: the run's arch if not posebert, "
+                        "else its folder name)")
     p.add_argument("--out", default=None, help="report folder (default: the work dir)")
     p.add_argument("--no-report", action="store_true", help="print the tables, write no report")
     p.add_argument("--force", action="store_true", help="replace an existing report")
@@ -471,21 +536,41 @@ def evaluate_command(args) -> int:
         print(f"posebert-jax evaluate: error: {args.json} exists; pass --force to replace it",
               file=sys.stderr)
         return 2
+    try:
+        compared = [_compare_spec(c) for c in args.compare]
+    except ValueError as e:
+        print(f"posebert-jax evaluate: error: {e}", file=sys.stderr)
+        return 2
     model, cfg, store = load_sequence_model(args.workdir, best=not args.last, store=args.store)
     first, *more = args.splits
-    res = run_tasks(model, store, tasks=tasks, split=first, train_split=args.train_split,
-                    body_model=args.body_model, observed=args.observed,
-                    horizons=tuple(args.horizons), progress=True)
+    run = dict(tasks=tasks, split=first, train_split=args.train_split, body_model=args.body_model,
+               observed=args.observed, horizons=tuple(args.horizons))
+    others, used = [], set()
+    for label, path in compared:
+        other, ocfg, _ = load_sequence_model(path, best=not args.last, store=store.path)
+        if label is None:
+            arch = getattr(ocfg.model, "arch", "posebert")
+            label = arch if arch != "posebert" and arch not in used else _safe_label(Path(path).name)
+        used.add(label)
+        others.append((label, path, other))
+    res = run_tasks(model, store, progress=True, **run)
+    for label, path, other in others:
+        print(f"[evaluate] compared model {label!r}: {path}")
+        merge_compared(res, run_tasks(other, store, log=lambda s: None, **run), label,
+                       source=str(path))
     for split in [first] + more:  # denoise / fill of every split under "<split>_<task>"
         for name, spec in (("denoise", DENOISE), ("fill", FILL)):
             if name not in tasks:
                 continue
             if split == first:
                 res[f"{split}_{name}"] = res.pop(name)
-            else:
-                seqs, roots = split_clips(store, split)
-                res[f"{split}_{name}"] = evaluate_sequences(seqs, store.skeleton, spec,
+                continue
+            seqs, roots = split_clips(store, split)
+            res[f"{split}_{name}"] = r = evaluate_sequences(seqs, store.skeleton, spec,
                                                             model=model, roots=roots)
+            for label, _, other in others:
+                r[label] = evaluate_sequences(seqs, store.skeleton, spec, model=other,
+                                              roots=roots, methods=("posebert",))["posebert"]
     res["meta"] = {"workdir": str(args.workdir), "config": cfg.name, "store": str(store.path),
                    "checkpoint": "last" if args.last else "best"}
     print(reports.markdown({k: v for k, v in res.items() if k != "_plot"},
@@ -501,6 +586,25 @@ def evaluate_command(args) -> int:
                                   up_axis=(store.manifest or {}).get("up_axis", "y"))
         print(f"report: {md}")
     return 0
+
+
+def _safe_label(name: str) -> str:
+    import re
+    label = re.sub(r"[^A-Za-z0-9_-]", "_", name)[:32]
+    return label if label[:1].isalpha() and label not in RESERVED_LABELS else f"m_{label}"[:32]
+
+
+def _compare_spec(spec: str):
+    """'LABEL=RUN' or 'RUN' -> (label or None, run folder); the folder must exist."""
+    from pathlib import Path
+    label, sep, path = spec.partition("=")
+    if not sep:
+        label, path = None, spec
+    else:
+        check_label(label)
+    if not Path(path).is_dir():
+        raise ValueError(f"--compare {spec}: {path} is not a run folder")
+    return label, path
 
 
 def quick_tasks(model: SequenceModel, store, *, split: str = "test", train_split: str = "train",

@@ -302,3 +302,67 @@ def test_mpjpe_only_summary_equals_the_full_one(motion):
         assert set(fast[m]) == {"mpjpe", "frames", "mpjpe_missing", "frames_missing"}
         for k in ("mpjpe", "mpjpe_missing"):
             assert fast[m][k] == pytest.approx(full[m][k], rel=1e-9)
+
+
+def test_a_compared_model_becomes_a_column_of_every_table_and_plot(tmp_path):
+    """merge_compared: a second model's numbers sit beside PoseBERT's in every task, equal to
+    what it scores alone (same draws); other draws or rows are an error; the report shows it."""
+    from posebert_jax.reports import markdown, write_report
+    from posebert_jax.store import MotionStore
+    store = MotionStore.open(write_tiny_store(tmp_path / "s", lengths=(300, 120, 200, 60)))
+
+    def half_way(inputs, mask):  # a different 'model': the input pulled half-way to the identity
+        out = identity_predict(inputs, mask)["sixd"]
+        eye = jnp.tile(jnp.asarray([1.0, 0, 0, 0, 1, 0]), out.shape[-1] // 6)
+        six = 0.5 * (out + eye)
+        return {"rotmats": jnp.asarray(sixd_to_rotmat(np.asarray(six).reshape(*six.shape[:2], -1, 6))),
+                "sixd": six}
+
+    kw = dict(rates=(0.0, 0.5), log=lambda s: None, tasks=("denoise", "drop", "future", "inbetween"))
+    main = tasks.run_tasks(SequenceModel(identity_predict, 48), store, **kw)
+    other = tasks.run_tasks(SequenceModel(half_way, 48), store, **kw)
+    alone = json.loads(json.dumps({k: v for k, v in other.items() if k != "_plot"}))
+    tasks.merge_compared(main, other, "halfway", source="runs/h")
+    for key, ref in (("drop_curve", "rate"), ("future", "horizon"), ("inbetween", "length")):
+        for r, o in zip(main[key], alone[key]):
+            assert r[ref] == o[ref]
+            assert r["halfway"] == o["posebert"] and r["halfway"] != r["posebert"]
+    assert main["denoise"]["halfway"] == alone["denoise"]["posebert"]
+    assert main["drop_curve"][1]["gain"]["halfway"] == alone["drop_curve"][1]["gain"]["posebert"]
+    assert "halfway" in main["_plot"]["per_frame"]["mpjpe"]
+    md = markdown({k: v for k, v in main.items() if k != "_plot"})
+    assert md.count("halfway") >= 5 and "halfway = runs/h" in md   # every table + the header
+    write_report(main, tmp_path / "rep")
+    data = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert data["compared"][0]["label"] == "halfway"
+    # misuse: a reserved or repeated label, other draws (another split)
+    with pytest.raises(ValueError, match="reserved|none of"):
+        tasks.merge_compared(main, other, "slerp")
+    with pytest.raises(ValueError, match="twice"):
+        tasks.merge_compared(main, other, "halfway")
+    elsewhere = tasks.run_tasks(SequenceModel(half_way, 48), store, split="cross_clip",
+                                **{**kw, "tasks": ("denoise", "drop")})
+    with pytest.raises(ValueError, match="same store and split"):
+        tasks.merge_compared(main, elsewhere, "cross")
+
+
+def test_cli_evaluate_compares_a_bigru_run(tmp_path):
+    from posebert_jax.cli import main
+    store = write_tiny_store(tmp_path / "store")
+    runs = {}
+    for name, extra in (("pb", []), ("gru", ["model.arch='bigru'"])):
+        runs[name] = tmp_path / name
+        assert main(["train", "--config", "tiny", "--workdir", str(runs[name]), "--no-progress",
+                     "--set", f"data.store={store!r}", "train.steps=2", "train.eval_every=2",
+                     *extra]) == 0
+    out = tmp_path / "r.json"
+    assert main(["evaluate", "--workdir", str(runs["pb"]), "--compare", str(runs["gru"]),
+                 "--task", "denoise", "drop", "--splits", "test", "cross_clip",
+                 "--json", str(out), "--no-report"]) == 0
+    res = json.loads(out.read_text())
+    assert res["compared"][0]["label"] == "bigru"
+    assert all("bigru" in r for r in res["drop_curve"])
+    assert np.isfinite(res["cross_clip_denoise"]["bigru"]["mpjpe"])
+    assert res["cross_clip_denoise"]["bigru"] != res["cross_clip_denoise"]["posebert"]
+    assert main(["evaluate", "--workdir", str(runs["pb"]), "--compare", str(tmp_path / "none"),
+                 "--no-report"]) == 2
