@@ -25,7 +25,7 @@ from posebert_jax.np_rotations import rotvec_to_rotmat
 __all__ = ["MaskConfig", "sample_mask", "rotation_noise", "perturb_random_joints",
            "replace_with_other_sequence", "keypoint_noise",
            "sample_rotation_noise", "sample_joint_perturbation", "apply_rotation_noise",
-           "sample_window_perturbation"]
+           "sample_window_perturbation", "sample_transition_mask"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +47,14 @@ class MaskConfig:
                                      # stays visible): a future to predict. Random blocks reach
                                      # the window's end only by chance (1 window in ~10 for
                                      # lafan_long), so future prediction is otherwise rare
+    transition_prob: float = 0.0     # probability that a window's mask is an in-betweening one
+                                     # instead (LAFAN1 benchmark shape): `transition_context`
+                                     # visible frames at a random start, a gap of
+                                     # transition_min..transition_max masked frames, one visible
+                                     # target frame, every other frame masked
+    transition_context: int = 10
+    transition_min: int = 5
+    transition_max: int = 30
     noise: bool = True
     noise_std: float = 0.05          # rad, Gaussian rotation vector per joint and frame
     noise_prob: float = 1.0          # probability that a window gets the noise at all (else clean:
@@ -66,10 +74,15 @@ class MaskConfig:
         if not 0.0 <= self.mask_lower <= self.mask_upper <= 1.0:
             raise ValueError(f"MaskConfig: need 0 <= mask_lower <= mask_upper <= 1, got "
                              f"{self.mask_lower}, {self.mask_upper}")
+        if not 1 <= self.transition_min <= self.transition_max or self.transition_context < 1:
+            raise ValueError(f"MaskConfig: need transition_context >= 1 and 1 <= transition_min "
+                             f"<= transition_max, got {self.transition_context}, "
+                             f"{self.transition_min}, {self.transition_max}")
         if not 1 <= self.block_min <= self.block_max:
             raise ValueError(f"MaskConfig: need 1 <= block_min <= block_max, got "
                              f"{self.block_min}, {self.block_max}")
-        for f in ("random_pose_fraction", "joint_perturb_fraction", "noise_prob", "tail_prob"):
+        for f in ("random_pose_fraction", "joint_perturb_fraction", "noise_prob", "tail_prob",
+                  "transition_prob"):
             if not 0.0 <= getattr(self, f) <= 1.0:
                 raise ValueError(f"MaskConfig.{f} must be in [0, 1], got {getattr(self, f)}")
         for f in ("noise_std", "noise_std_min", "joint_perturb_std", "keypoint_noise_std"):
@@ -123,6 +136,25 @@ def sample_mask(rng: np.random.Generator, T: int, lower: float = 0.0, upper: flo
     starts = np.cumsum(gaps[:nb]) + np.concatenate([[0], np.cumsum(lens[:-1])]) + np.arange(nb)
     idx = np.concatenate([np.arange(s, s + n) for s, n in zip(starts, lens)])
     mask[idx] = 0.0
+    return mask
+
+
+def sample_transition_mask(rng: np.random.Generator, T: int, context: int, gap_min: int,
+                           gap_max: int) -> np.ndarray:
+    """(T,) float32 in-betweening mask: `context` visible frames from a uniform start, then a gap
+    of n masked frames, n uniform in [gap_min, gap_max], then one visible target frame; all other
+    frames masked. Cut to fit T: the gap first (to at least 1 frame if T allows), then the
+    context (to 1); T < 2 gives one visible frame."""
+    T = int(T)
+    mask = np.zeros(T, np.float32)
+    if T < 3:
+        mask[:1] = 1.0
+        return mask
+    n = min(int(rng.integers(gap_min, gap_max + 1)), T - 2)
+    c = min(context, T - n - 1)
+    start = int(rng.integers(0, T - (c + n + 1) + 1))
+    mask[start:start + c] = 1.0
+    mask[start + c + n] = 1.0
     return mask
 
 
@@ -232,6 +264,9 @@ def sample_window_perturbation(rng: np.random.Generator, T: int, J: int, num_val
         if cfg.tail_prob > 0 and num_valid > 1 and rng.random() < cfg.tail_prob:
             k = min(int(rng.integers(cfg.block_min, cfg.block_max + 1)), num_valid - 1)
             mask[num_valid - k:num_valid] = 0.0
+        if cfg.transition_prob > 0 and rng.random() < cfg.transition_prob:
+            mask[:num_valid] = sample_transition_mask(rng, num_valid, cfg.transition_context,
+                                                      cfg.transition_min, cfg.transition_max)
     else:
         mask[:num_valid] = 1.0
     return eps, mask

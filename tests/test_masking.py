@@ -179,3 +179,33 @@ def test_tail_masking_hides_the_window_end_at_its_rate_and_default_unchanged():
     np.testing.assert_array_equal(m0[:valid], ref)
     with pytest.raises(ValueError, match="tail_prob"):
         M.MaskConfig(tail_prob=1.5)
+
+
+def test_transition_masks_have_the_benchmark_shape():
+    """transition_prob: that fraction of windows shows `context` visible frames, a gap of
+    min..max masked ones and one visible target, nothing else (hand-checked run lengths); starts
+    cover the window; short windows are cut, never left without a visible frame."""
+    T, J = 48, 3
+    cfg = M.MaskConfig(noise=False, transition_prob=0.5, transition_context=10,
+                       transition_min=5, transition_max=30)
+    rng = np.random.default_rng(1)
+    shaped, gaps, starts = 0, [], []
+    for _ in range(1000):
+        _, m = M.sample_window_perturbation(rng, T, J, 44, cfg)
+        assert not m[44:].any()
+        vis = np.flatnonzero(m)
+        if len(vis) == 11 and vis[9] - vis[0] == 9 and vis[10] - vis[9] > 1:
+            shaped += 1
+            gaps.append(vis[10] - vis[9] - 1)
+            starts.append(vis[0])
+    assert abs(shaped / 1000 - 0.5) < 0.06
+    assert min(gaps) >= 5 and max(gaps) <= 30 and 15 < np.mean(gaps) < 20
+    assert min(starts) == 0 and max(starts) > 20
+    for n_valid in (1, 2, 3, 8, 12):
+        m = M.sample_transition_mask(rng, n_valid, 10, 5, 30)
+        assert m.sum() >= 1 and m.shape == (n_valid,)
+    m = M.sample_transition_mask(np.random.default_rng(0), 8, 10, 5, 30)
+    vis = np.flatnonzero(m)    # 8 frames: a gap of 5 or 6, context cut to fill the rest
+    assert m.sum() == 8 - (vis[-1] - vis[-2] - 1) and vis[-1] - vis[-2] - 1 >= 5
+    with pytest.raises(ValueError, match="transition"):
+        M.MaskConfig(transition_min=0)
