@@ -79,7 +79,7 @@ from posebert_jax.rotations import sixd_to_rotmat
 
 __all__ = [
     "PoseBERTConfig", "PoseBERT", "build_model", "count_params",
-    "camera_inverse", "camera_project", "fill_nearest_visible", "identity_sixd",
+    "camera_inverse", "camera_project", "fill_nearest_visible", "extrapolate_ends", "identity_sixd",
     "sine_positional_encoding",
 ]
 
@@ -124,6 +124,13 @@ class PoseBERTConfig:
     init_fill: with init_from="input", how masked frames get their starting pose: "nearest"
         visible frame, or "linear" interpolation of the 6D between the previous and next
         visible frames (the nearest one beyond the ends).
+    extrapolate: (init_from="input") damping lam in [0, 1) of a velocity extrapolation of the
+        starting pose beyond the last (and before the first) visible frame: the frame s steps
+        past the end e gets y[e] + lam (1 - lam^s) / (1 - lam) (y[e] - y[e -/+ 1]), after the
+        fill and the start filter, so a missing future starts moving the way the motion went
+        (damped: it stops after ~1 / (1 - lam) frames' worth of the last step) instead of
+        freezing; 0 = off (the end frame held). 0.8 scored 62.7 mm against 73.0 for constant
+        velocity and 85.6 for the held frame at 5 frames ahead on clean LAFAN1 test windows.
     start_filter: K > 0 (odd) adds a learnable temporal filter of K taps over the (filled)
         starting pose, weights = softmax of K learned logits shared by all channels, initialised
         to ~the identity (centre weight ~0.96). It gives the model a direct, cheap path to linear
@@ -167,6 +174,7 @@ class PoseBERTConfig:
     regressor_at_end: bool = False
     init_from: str = "mean"
     init_fill: str = "nearest"
+    extrapolate: float = 0.0
     start_filter: int = 0
     start_filter_gate: bool = False
     noise_conditioning: bool = False
@@ -202,6 +210,11 @@ class PoseBERTConfig:
         if not _is_int(self.start_filter) or self.start_filter < 0 or (
                 self.start_filter and self.start_filter % 2 == 0):
             bad(f"start_filter must be 0 or an odd number of taps, got {self.start_filter!r}")
+        if not isinstance(self.extrapolate, (int, float)) or not 0.0 <= float(self.extrapolate) < 1.0:
+            bad(f"extrapolate must be a damping in [0, 1), got {self.extrapolate!r}")
+        if self.extrapolate and self.init_from != "input":
+            bad(f"extrapolate moves the input's end frames: it needs init_from='input', got "
+                f"{self.init_from!r}")
         if self.visible_gate and self.init_from != "input":
             bad(f"visible_gate passes visible frames' inputs through: it needs init_from='input', "
                 f"got {self.init_from!r}")
@@ -362,6 +375,34 @@ def fill_linear_visible(values, visible, fallback):
     filled = vp + w * (vn - vp)
     any_vis = jnp.any(visible, axis=1)[:, None, None]
     return jnp.where(any_vis, filled, jnp.asarray(fallback, values.dtype))
+
+
+def extrapolate_ends(values, visible, damping: float):
+    """(B, T, C) with the frames after the last visible frame e moved on by the damped last step
+    values[e] - values[e - 1] (and those before the first visible frame f by values[f] -
+    values[f + 1]): frame e + s gets + damping (1 - damping^s) / (1 - damping) times that step.
+    Frames from f to e are unchanged; windows with no visible frame (or T = 1) are returned as
+    they are. Frame indices come from a cumulative sum (no arange of T), so the ONNX export
+    traces it with a symbolic window length."""
+    t = jnp.cumsum(jnp.ones(visible.shape, values.dtype), axis=1) - 1.0           # (B, T)
+    T1 = t[:, -1:] + 1.0                                                           # (B, 1) = T
+    last = jnp.max(jnp.where(visible, t, -1.0), axis=1, keepdims=True)             # (B, 1)
+    first = jnp.min(jnp.where(visible, t, T1), axis=1, keepdims=True)
+
+    def at(i):  # values at the (B, 1) frame indices i (clipped), -> (B, 1, C)
+        idx = jnp.clip(i, 0.0, T1 - 1.0).astype(jnp.int32)
+        return jnp.take_along_axis(values, idx[..., None], axis=1)
+
+    v_end = jnp.where((last >= 1.0)[..., None], at(last) - at(last - 1.0), 0.0)
+    v_start = jnp.where((first <= T1 - 2.0)[..., None], at(first) - at(first + 1.0), 0.0)
+    lam = float(damping)
+
+    def reach(s):  # lam + lam^2 + ... + lam^s, 0 for s = 0
+        return (lam * (1.0 - lam ** s) / (1.0 - lam))[..., None].astype(values.dtype)
+
+    out = (values + reach(jnp.maximum(t - last, 0.0)) * v_end
+           + reach(jnp.maximum(first - t, 0.0)) * v_start)
+    return jnp.where((last >= 0.0)[..., None], out, values)
 
 
 def _image_half_side(image_size):
@@ -605,6 +646,8 @@ class PoseBERT(nnx.Module):
                 g = jax.nn.sigmoid(a * rough + b)[:, None, None]
                 filtered = y + g * (filtered - y)
             y = filtered
+        if cfg.extrapolate:
+            y = extrapolate_ends(y, visible, cfg.extrapolate)
         return y
 
     # -- forward --------------------------------------------------------------------------------

@@ -144,6 +144,26 @@ def _fill_linear(values, visible, fallback):
     return np.where(visible.any(1)[:, None, None], vp + w * (vn - vp), fallback)
 
 
+def _extrapolate_ends(values, visible, lam):
+    """Frames past the last visible e move on by lam (1 - lam^s) / (1 - lam) (v[e] - v[e-1]),
+    those before the first visible f by the same of (v[f] - v[f+1]); see model.extrapolate_ends."""
+    B, T, _ = values.shape
+    out = values.copy()
+    for b in range(B):   # a handful of windows: plain indexing is clearer than vectorising
+        vis = np.flatnonzero(visible[b])
+        if not len(vis):
+            continue
+        first, last = vis[0], vis[-1]
+        reach = lambda s: lam * (1.0 - lam ** s) / (1.0 - lam)
+        if last >= 1:
+            s = np.arange(1, T - last)
+            out[b, last + 1:] += reach(s)[:, None] * (values[b, last] - values[b, last - 1])
+        if first <= T - 2:
+            s = np.arange(first, 0, -1)
+            out[b, :first] += reach(s)[:, None] * (values[b, first] - values[b, first + 1])
+    return out
+
+
 def _roughness(values, visible):
     """(B,) log mean squared second difference over runs of three visible frames."""
     B, T = values.shape[:2]
@@ -248,6 +268,8 @@ def numpy_forward(weights, inputs, mask, *, dtype=np.float64) -> dict:
                 r = _roughness(y, visible) if rough is None else rough
                 filtered = y + _sigmoid(a * r + b)[:, None, None] * (filtered - y)
             y = filtered
+        if cfg.get("extrapolate"):
+            y = _extrapolate_ends(y, visible, float(cfg["extrapolate"]))
     with_t = cfg["predict_translation"]
     yt = np.broadcast_to(W["mean_transl"], (B, T, 3)).copy() if with_t else None
 

@@ -52,6 +52,7 @@ def official_incompatibilities(cfg) -> list[str]:
     """The options of PoseBERTConfig `cfg` the official architecture does not have ([] = ok)."""
     want = dict(arch="posebert", pos_encoding="learned", max_len=OFFICIAL_PE_ROWS,
                 init_from="mean", start_filter=0, noise_conditioning=False, visible_gate=False,
+                extrapolate=0.0,
                 predict_translation=False, regressor_at_end=False, regressor_iters=1)
     return [f"model.{k}={getattr(cfg, k)!r} (official: {v!r})" for k, v in want.items()
             if getattr(cfg, k) != v]

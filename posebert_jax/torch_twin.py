@@ -138,6 +138,28 @@ def _fill(torch, values, visible, fallback, kind):
     return torch.where(any_vis, filled, torch.as_tensor(fallback, dtype=values.dtype))
 
 
+def _extrapolate(torch, values, visible, lam):
+    """model.extrapolate_ends: frames past the last / before the first visible frame move on by
+    the damped end step."""
+    B, T, C = values.shape
+    t = torch.arange(T, dtype=values.dtype)[None].expand(B, -1)
+    last = torch.where(visible, t, torch.full_like(t, -1.0)).amax(1, keepdim=True)
+    first = torch.where(visible, t, torch.full_like(t, float(T))).amin(1, keepdim=True)
+
+    def at(i):
+        idx = i.clamp(0, T - 1).long()[..., None].expand(-1, -1, C)
+        return torch.gather(values, 1, idx)
+
+    v_end = torch.where((last >= 1)[..., None], at(last) - at(last - 1), torch.zeros(()))
+    v_start = torch.where((first <= T - 2)[..., None], at(first) - at(first + 1), torch.zeros(()))
+
+    def reach(s):
+        return (lam * (1.0 - lam ** s) / (1.0 - lam))[..., None]
+
+    out = values + reach((t - last).clamp(min=0)) * v_end + reach((first - t).clamp(min=0)) * v_start
+    return torch.where((last >= 0)[..., None], out, values)
+
+
 def TorchPoseBERT(cfg):
     """nn.Module twin of `model.PoseBERT(cfg)`; forward(inputs, mask) -> dict like ours."""
     torch = _torch()
@@ -185,6 +207,8 @@ def TorchPoseBERT(cfg):
                     g = torch.sigmoid(self.start_gate[0] * rough + self.start_gate[1])[:, None, None]
                     filt = y + g * (filt - y)
                 y = filt
+            if cfg.extrapolate:
+                y = _extrapolate(torch, y, visible, float(cfg.extrapolate))
             return y
 
         def forward(self, inputs, mask):
