@@ -298,7 +298,7 @@ def no_velocity_baseline(rotmats, mask, *, axis: int | None = None) -> np.ndarra
 
 
 def velocity_baseline(rotmats, mask, *, axis: int | None = None,
-                      space: str = "rotvec") -> np.ndarray:
+                      space: str = "rotvec", damping: float = 1.0) -> np.ndarray:
     """Future-prediction baseline "velocity": extrapolate with the last visible velocity.
 
     For a masked frame t with last visible frames ``b < a <= t`` (per joint, local rotations):
@@ -307,10 +307,16 @@ def velocity_baseline(rotmats, mask, *, axis: int | None = None,
       ``r = log(R_b^T R_a)`` (axis-angle of the relative rotation, body frame);
     * ``space="sixd"``: :func:`linear_extrapolate` on 6D, then Gram-Schmidt.
 
+    damping lam < 1 ("damped velocity", rotvec only): the step count t - a becomes
+    lam + lam^2 + ... + lam^(t-a), so the motion slows and stops after ~1 / (1 - lam) frames'
+    worth of the last step (1.0: constant velocity).
     Zero velocity with a single visible frame before t; frames before the first visible one
     copy it. Visible frames are returned unchanged (re-orthonormalised for 6D input).
     """
     six, ax, dtype = _as_sixd(rotmats, axis, "velocity_baseline")
+    if not 0.0 < damping <= 1.0 or (damping < 1.0 and space != "rotvec"):
+        raise ValueError(f"baselines.velocity_baseline: damping must be in (0, 1] (below 1 with "
+                         f"space='rotvec' only), got {damping!r} with space={space!r}")
     if space == "sixd":
         return sixd_to_rotmat(linear_extrapolate(six, mask, axis=ax)).astype(dtype, copy=False)
     if space != "rotvec":
@@ -320,6 +326,8 @@ def velocity_baseline(rotmats, mask, *, axis: int | None = None,
     r = sixd_to_rotmat(six)
     vis = _visible(mask, r.shape[: ax + 1], "velocity_baseline")
     a, b, k = _anchor_indices(vis)
+    if damping < 1.0:
+        k = damping * (1.0 - damping ** k) / (1.0 - damping)
     ra = _gather_time(r, a, ax)
     rb = _gather_time(r, np.maximum(b, 0), ax)
     rate = np.where(b >= 0, k / np.maximum(a - b, 1), 0.0)

@@ -24,6 +24,7 @@ METHOD_STYLE = {  # label, colour, line style
     "input": ("input (nearest fill)", "C3", ":"), "slerp": ("slerp fill", "C2", "--"),
     "savgol": ("Savitzky-Golay", "C1", "-."), "median": ("median", "C4", "--"),
     "no_velocity": ("no velocity", "C3", ":"), "velocity": ("constant velocity", "C1", "-."),
+    "damped_velocity": ("damped velocity", "C4", "--"),
     "interp": ("Interpolation", "C2", "--"), "zero_vel": ("Zero-Velocity", "C3", ":"),
 }
 _EXTRA_COLOURS = ("C5", "C6", "C8", "C9", "C7")
@@ -83,8 +84,14 @@ def goals(res: dict) -> dict:
         meas = [r for r in rows if r.get("posebert") is not None]
         lost = [r["horizon"] for r in meas if r["posebert"] > min(r["no_velocity"], r["velocity"])]
         nm = [r["horizon"] for r in rows if r.get("posebert") is None]
+        # the goal is the (no / constant velocity); the damped baseline is reported beside
+        damped = [r["horizon"] for r in meas if r.get("damped_velocity") is not None
+                  and r["posebert"] > r["damped_velocity"]]
         detail = ("best at every measurable horizon" if not lost else
-                  f"not best at horizons {lost}") + (f"; not measurable: {nm}" if nm else "")
+                  f"not best at horizons {lost}") + (f"; not measurable: {nm}" if nm else "") + (
+                  f"; behind damped velocity at horizons {damped}" if damped else
+                  ("; ahead of damped velocity too" if meas and any(
+                      r.get("damped_velocity") is not None for r in meas) else ""))
         g[f"{key}_best_at_every_horizon"] = {"met": (not lost) if meas else None,
                                              "detail": detail}
     ib = res.get("inbetween")
@@ -120,7 +127,8 @@ def drop_table(rows, extra=()) -> str:
 
 
 def future_table(rows, extra=()) -> str:
-    cols = ("no_velocity", "velocity", "posebert") + tuple(extra)
+    cols = tuple(c for c in ("no_velocity", "velocity", "damped_velocity")
+                 if any(r.get(c) is not None for r in rows)) + ("posebert",) + tuple(extra)
     lines = ["| horizon (frames) | " + " | ".join(style(c, extra)[0] for c in cols) + " |",
              "|---|" + "---|" * len(cols)]
     for r in rows:
@@ -250,7 +258,7 @@ def plot_future(noisy, clean, path, extra=()) -> None:
             ax.set_visible(False)
             continue
         hs = [r["horizon"] for r in rows]
-        for m in ("no_velocity", "velocity", "posebert") + tuple(extra):
+        for m in ("no_velocity", "velocity", "damped_velocity", "posebert") + tuple(extra):
             ys = [np.nan if r.get(m) is None else r[m] for r in rows]
             if np.all(np.isnan(ys)):
                 continue

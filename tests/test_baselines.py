@@ -222,6 +222,27 @@ def test_velocity_baselines_extrapolate_constant_angular_velocity():
         B.velocity_baseline(body, mask, space="euler")
 
 
+def test_damped_velocity_slows_by_the_damping_powers():
+    """damping lam: under body-frame constant angular velocity w, frame 3 + s is
+    R_3 exp((lam + ... + lam^s) w) (summed one power at a time here); lam = 1 is constant velocity."""
+    clean = _smooth_sequence(n=10, joints=3, seed=9)
+    w = np.array([[0.05, -0.02, 0.03], [0.0, 0.1, 0.0], [-0.04, 0.0, 0.02]])
+    body = np.einsum("jab,tjbc->tjac", clean[0], _rotmats(np.arange(10)[:, None, None] * w))
+    mask = np.zeros(10, bool)
+    mask[:4] = True
+    lam = 0.7
+    got = B.velocity_baseline(body, mask, damping=lam)
+    for s in range(1, 7):
+        reach = sum(lam ** i for i in range(1, s + 1))
+        want = np.einsum("jab,jbc->jac", body[3], _rotmats(reach * w))
+        np.testing.assert_allclose(got[3 + s], want, atol=1e-9)
+    np.testing.assert_allclose(got[:4], body[:4], atol=1e-12)
+    np.testing.assert_allclose(B.velocity_baseline(body, mask, damping=1.0), body, atol=1e-9)
+    for bad in (dict(damping=0.0), dict(damping=1.5), dict(damping=0.8, space="sixd")):
+        with pytest.raises(ValueError, match="damping"):
+            B.velocity_baseline(body, mask, **bad)
+
+
 def test_velocity_baseline_batched_matches_rows():
     seqs = np.stack([_smooth_sequence(n=8, joints=2, seed=s) for s in (10, 11)])
     mask = np.array([[1, 1, 1, 0, 0, 1, 0, 0], [0, 1, 1, 1, 1, 0, 0, 0]], bool)

@@ -144,10 +144,12 @@ def test_velocity_propagation_exact_on_constant_angular_velocity():
                        observed=15, horizons=(5, 10, 30), noise_std=0.0, stride=5)
     assert [r["horizon"] for r in res["rows"]] == [5, 10, 30]
     for r in res["rows"]:
-        assert set(r) == {"horizon", "posebert", "no_velocity", "velocity"}
+        assert set(r) == {"horizon", "posebert", "no_velocity", "velocity", "damped_velocity"}
         assert r["posebert"] is None
         assert r["velocity"] < 1e-3                     # mm: exact up to float32
         assert r["no_velocity"] > 1.0
+        # damped: it moves on (closer than holding) but falls behind the constant motion
+        assert r["velocity"] < r["damped_velocity"] < r["no_velocity"]
     assert res["rows"][2]["no_velocity"] > res["rows"][0]["no_velocity"]
 
 
