@@ -48,3 +48,18 @@ def random_inputs(cfg, B: int, T: int, seed: int = 0):
         mask[2] = False
     x[~mask] = np.nan  # masked frames' contents must never reach the outputs
     return x, mask
+
+
+def torch_twin_outputs(model, x, mask) -> dict:
+    """The PyTorch twin of `model`, on its weights, in eval mode: outputs on (x, mask) as NumPy.
+    (Callers skip first when torch is absent.)"""
+    import torch
+
+    from posebert_jax.torch_twin import TorchPoseBERT, load_jax_params
+    twin = TorchPoseBERT(model.cfg)
+    load_jax_params(twin, nnx.split(model, nnx.Param)[1])
+    twin.eval()
+    with torch.no_grad():
+        out = twin(torch.from_numpy(np.asarray(x, np.float32)),
+                   torch.from_numpy(np.asarray(mask, np.float32)))
+    return {k: v.numpy() for k, v in out.items() if hasattr(v, "numpy")}

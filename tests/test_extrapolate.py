@@ -102,15 +102,11 @@ def test_numpy_forward_follows_the_extrapolation():
 
 
 def test_torch_twin_follows_the_extrapolation():
-    torch = pytest.importorskip("torch", reason="the PyTorch twin needs the optional 'bench' extra")
-    from posebert_jax.torch_twin import TorchPoseBERT, load_jax_params
+    pytest.importorskip("torch", reason="the PyTorch twin needs the optional 'bench' extra")
+    from export_fixtures import torch_twin_outputs
     model, x, m = _mid_model(seed=2)
-    twin = TorchPoseBERT(model.cfg)
-    load_jax_params(twin, nnx.split(model, nnx.Param)[1])
-    twin.eval()
-    with torch.no_grad():
-        theirs = twin(torch.from_numpy(x[:3]), torch.from_numpy(m.astype(np.float32)))
-    np.testing.assert_allclose(np.asarray(model(x[:3], m)["sixd"]), theirs["sixd"].numpy(), atol=2e-5)
+    theirs = torch_twin_outputs(model, x[:3], m)
+    np.testing.assert_allclose(np.asarray(model(x[:3], m)["sixd"]), theirs["sixd"], atol=2e-5)
 
 
 def test_onnx_graph_follows_the_extrapolation(tmp_path):

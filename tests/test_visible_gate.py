@@ -214,17 +214,13 @@ def test_numpy_forward_follows_the_gate():
 
 
 def test_torch_twin_follows_the_gate():
-    torch = pytest.importorskip("torch", reason="the PyTorch twin needs the optional 'bench' extra")
-    from posebert_jax.torch_twin import TorchPoseBERT, load_jax_params
+    pytest.importorskip("torch", reason="the PyTorch twin needs the optional 'bench' extra")
+    from export_fixtures import torch_twin_outputs
     model, x, m = _mid_gate_model_and_inputs(seed=8)
-    twin = TorchPoseBERT(model.cfg)
-    load_jax_params(twin, nnx.split(model, nnx.Param)[1])
-    twin.eval()
-    with torch.no_grad():
-        theirs = twin(torch.from_numpy(x), torch.from_numpy(m.astype(np.float32)))
+    theirs = torch_twin_outputs(model, x, m)
     ours = model(x, m)
     for k in ("sixd", "layers"):
-        np.testing.assert_allclose(np.asarray(ours[k]), theirs[k].numpy(), atol=2e-5, err_msg=k)
+        np.testing.assert_allclose(np.asarray(ours[k]), theirs[k], atol=2e-5, err_msg=k)
 
 
 def test_onnx_graph_follows_the_gate(tmp_path):
