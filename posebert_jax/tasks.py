@@ -415,8 +415,8 @@ def run_tasks(model: SequenceModel | None, store, *, tasks=TASKS, split: str = "
 
 # names a compared model cannot take: the baselines' and the rows' own keys
 RESERVED_LABELS = frozenset({"posebert", "input", "nearest", "slerp", "savgol", "median",
-                             "no_velocity", "velocity", "damped_velocity", "interp", "zero_vel", "rate", "gain",
-                             "horizon", "length", "num_frames", "task", "vertices"})
+                             "no_velocity", "velocity", "damped_velocity", "interp", "zero_vel",
+                             "rate", "gain", "horizon", "length", "num_frames", "task", "vertices"})
 
 
 def check_label(label: str) -> str:
@@ -438,8 +438,9 @@ def merge_compared(res: dict, other: dict, label: str, *, source: str = "") -> d
     if label in {c["label"] for c in res.get("compared", [])}:
         raise ValueError(f"compared model label {label!r} is used twice")
 
-    def same(a, b, what):
-        if a != b:
+    def same(a, b, what, *, close=False):
+        equal = np.allclose(_leaves(a), _leaves(b), rtol=1e-6, equal_nan=True) if close else a == b
+        if not equal:
             raise ValueError(f"compared model {label!r} ({source}): its {what} {b!r} differs from "
                              f"the main model's {a!r}; evaluate both on the same store and split")
 
@@ -452,9 +453,7 @@ def merge_compared(res: dict, other: dict, label: str, *, source: str = "") -> d
         rows, orows = res[key], other.get(key) or []
         same([r[ref] for r in rows], [r[ref] for r in orows], f"{key} {ref}s")
         for r, o in zip(rows, orows):
-            if not np.allclose(np.asarray(_leaves(r[base]), float), np.asarray(_leaves(o[base]), float),
-                               rtol=1e-6, equal_nan=True):
-                same(r[base], o[base], f"{key} {base} baseline at {ref} {r[ref]}")
+            same(r[base], o[base], f"{key} {base} baseline at {ref} {r[ref]}", close=True)
             r[label] = o.get("posebert")
             if "gain" in r:
                 r["gain"][label] = (o.get("gain") or {}).get("posebert")
@@ -469,8 +468,9 @@ def merge_compared(res: dict, other: dict, label: str, *, source: str = "") -> d
     return res
 
 
-def _leaves(x):
-    return [x[k] for k in sorted(x)] if isinstance(x, dict) else [x]
+def _leaves(x) -> np.ndarray:
+    """A baseline's number(s) as a float array (a dict of metrics: its values in key order)."""
+    return np.asarray([x[k] for k in sorted(x)] if isinstance(x, dict) else [x], float)
 
 
 def inbetween_goal(rows) -> dict:
