@@ -446,14 +446,16 @@ def merge_compared(res: dict, other: dict, label: str, *, source: str = "") -> d
 
     same(res.get("split"), other.get("split"), "split")
     same(res.get("num_frames"), other.get("num_frames"), "number of frames")
-    for key, ref, base in (("drop_curve", "rate", "nearest"), ("future", "horizon", "no_velocity"),
-                           ("future_clean", "horizon", "no_velocity"), ("inbetween", "length", "interp")):
-        if key not in res:
-            continue
+    tables = [(key, ref, base) for key, ref, base in (
+        ("drop_curve", "rate", "nearest"), ("future", "horizon", "no_velocity"),
+        ("future_clean", "horizon", "no_velocity"), ("inbetween", "length", "interp")) if key in res]
+    for key, ref, base in tables:   # every check first: a refused merge leaves `res` as it was
         rows, orows = res[key], other.get(key) or []
         same([r[ref] for r in rows], [r[ref] for r in orows], f"{key} {ref}s")
         for r, o in zip(rows, orows):
             same(r[base], o[base], f"{key} {base} baseline at {ref} {r[ref]}", close=True)
+    for key, _, _ in tables:
+        for r, o in zip(res[key], other[key]):
             r[label] = o.get("posebert")
             if "gain" in r:
                 r["gain"][label] = (o.get("gain") or {}).get("posebert")

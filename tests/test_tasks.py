@@ -347,6 +347,7 @@ def test_a_compared_model_becomes_a_column_of_every_table_and_plot(tmp_path):
     other_draws["inbetween"][1]["interp"]["l2p"] *= 1.01      # same rows, another baseline value
     with pytest.raises(ValueError, match="interp baseline at length 15"):
         tasks.merge_compared(main, other_draws, "drawn")
+    assert "drawn" not in main["drop_curve"][0]                # refused: nothing merged
     elsewhere = tasks.run_tasks(SequenceModel(half_way, 48), store, split="cross_clip",
                                 **{**kw, "tasks": ("denoise", "drop")})
     with pytest.raises(ValueError, match="same store and split"):
