@@ -545,11 +545,7 @@ def evaluate_command(args) -> int:
         print(f"posebert-jax evaluate: error: {args.json} exists; pass --force to replace it",
               file=sys.stderr)
         return 2
-    try:
-        compared = [_compare_spec(c) for c in args.compare]
-    except ValueError as e:
-        print(f"posebert-jax evaluate: error: {e}", file=sys.stderr)
-        return 2
+    compared = [_compare_spec(c) for c in args.compare]   # bad ones: exit 2 before any work
     model, cfg, store = load_sequence_model(args.workdir, best=not args.last, store=args.store)
     first, *more = args.splits
     run = dict(tasks=tasks, split=first, train_split=args.train_split, body_model=args.body_model,
