@@ -30,9 +30,9 @@ LAFAN_PARENTS = (-1, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 12, 11, 14, 15, 16, 1
 
 def synthetic_lafan_store(path: Path, frames: int = 10_000, seed: int = 0) -> Path:
     """Write a LAFAN-sized synthetic store (smooth random rotations) with the store writer."""
-    from posebert_jax.np_rotations import rotvec_to_rotmat
-    from posebert_jax.skeleton import Skeleton
-    from posebert_jax.store import write_store
+    from posebert_jax.maths.np_rotations import rotvec_to_rotmat
+    from posebert_jax.maths.skeleton import Skeleton
+    from posebert_jax.data.store import write_store
 
     # LAFAN1-like rest offsets (metres): bones along local x, left/right differ in the sign of z
     off = np.zeros((22, 3))
@@ -62,9 +62,9 @@ def synthetic_lafan_store(path: Path, frames: int = 10_000, seed: int = 0) -> Pa
 def bench(store, *, batch: int, window: int, batches: int, workers: int,
           representation: str) -> tuple[float, float]:
     """(windows/s in steady state, seconds to the first batch)."""
-    from posebert_jax.augment import AugmentConfig
-    from posebert_jax.data import DataConfig, make_train_dataset
-    from posebert_jax.masking import MaskConfig
+    from posebert_jax.data.augment import AugmentConfig
+    from posebert_jax.data.pipeline import DataConfig, make_train_dataset
+    from posebert_jax.data.masking import MaskConfig
 
     mask_cfg = MaskConfig(joint_perturb=True, keypoint_noise=representation != "rotations")
     aug_cfg = AugmentConfig(time_warp_prob=1.0)  # every augmentation on, time-warp every window
@@ -98,7 +98,7 @@ def main():
     ap.add_argument("--representation", nargs="+", default=["rotations", "keypoints3d+2d"])
     args = ap.parse_args()
 
-    from posebert_jax.store import MotionStore
+    from posebert_jax.data.store import MotionStore
 
     tmp = None
     path = args.store

@@ -33,16 +33,16 @@ def main(argv=None) -> int:
     import jax
     from flax import nnx
 
-    from posebert_jax import export as ex
-    from posebert_jax import numpy_forward as npf
-    from posebert_jax import onnx_export as ox
+    from posebert_jax.inference import export as ex
+    from posebert_jax.inference import numpy_forward as npf
+    from posebert_jax.inference import onnx_export as ox
     if args.weights:
         model, config = ex.load_export(args.weights)
         weights = npf.load_weights(args.weights)
         window = args.window or config.get("window") or 16
     else:
-        from posebert_jax.configs import model_preset
-        from posebert_jax.model import PoseBERT
+        from posebert_jax.config.presets import model_preset
+        from posebert_jax.models.posebert import PoseBERT
         model = PoseBERT(model_preset(args.preset), rngs=nnx.Rngs(0))
         arrays, config = ex.make_export(model)
         weights = dict(arrays, config_json=json.dumps(config))

@@ -9,7 +9,7 @@ median (and the 10th-90th percentile range) over --runs calls, in milliseconds, 
 compile time of each jitted function. With --grad
 it also times value_and_grad of a loss on the positions (what a training step pays).
 
-Measured results are recorded in the docstring of posebert_jax/kinematics.py's
+Measured results are recorded in the docstring of posebert_jax/maths/kinematics.py's
 DEFAULT_FK_METHOD choice and in the helper report.
 """
 from __future__ import annotations
@@ -21,10 +21,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from posebert_jax.kinematics import FK_METHODS, forward_kinematics, tree_levels
-from posebert_jax.rotations import rotvec_to_rotmat
+from posebert_jax.maths.kinematics import FK_METHODS, forward_kinematics, tree_levels
+from posebert_jax.maths.rotations import rotvec_to_rotmat
 
-from posebert_jax.skeleton import SMPL_PARENTS
+from posebert_jax.maths.skeleton import SMPL_PARENTS
 
 # LAFAN1 (Ubisoft) skeleton: Hips; left leg 1-4; right leg 5-8; spine 9-11, neck 12, head 13;
 # left arm 14-17 and right arm 18-21 hang off Spine2 (11).

@@ -4,7 +4,7 @@
     taskset -c 0 python benchmarks/bench_multirun.py --quick         # one core (1-core ratio)
     python benchmarks/bench_multirun.py --k 8 --widths all 4 --out benchmarks/results/multirun.json
 
-Measured side by side in one process (`posebert_jax.multirun.bench`): rounds of `--steps` lone
+Measured side by side in one process (`posebert_jax.training.multirun.bench`): rounds of `--steps` lone
 train steps (`Trainer.train_step`, the lone loop's program) and `--steps` steps of each K-run
 program (`multirun.make_vmapped_step`, K members differing in seed), medians over rounds.
 "with data": every step draws fresh batches the way the loops do (the lone run one batch, the
@@ -34,7 +34,7 @@ import numpy as np
 
 def machine() -> dict:
     """bench.machine_info() (CPU model, usable cores, bf16 hardware, jax, load)."""
-    from posebert_jax.bench import machine_info
+    from posebert_jax.bench.train_step import machine_info
     return machine_info()
 
 
@@ -75,10 +75,10 @@ def dispatch_overhead_ms(reps: int = 50) -> tuple[float, float]:
     optimizer state, batch, step), donated: what one step pays besides its kernels."""
     import dataclasses
 
-    from posebert_jax import data as data_lib
-    from posebert_jax.config import load_config
-    from posebert_jax.store import MotionStore
-    from posebert_jax.train import Trainer, _to_device, resolve_model_config
+    from posebert_jax.data import pipeline as data_lib
+    from posebert_jax.config.loading import load_config
+    from posebert_jax.data.store import MotionStore
+    from posebert_jax.training.train import Trainer, _to_device, resolve_model_config
     cfg = load_config("lafan")
     store = MotionStore.open(cfg.data.store)
     mc = resolve_model_config(cfg, store)
@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.quick:
         a.steps, a.rounds = 3, 3
-    from posebert_jax.multirun import bench
+    from posebert_jax.training.multirun import bench
 
     widths = tuple(None if w == "all" else int(w) for w in a.widths)
     t_start = time.perf_counter()

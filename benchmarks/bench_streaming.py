@@ -20,9 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from posebert_jax.config import load_config
-from posebert_jax.model import build_model
-from posebert_jax.streaming import StreamingRefiner
+from posebert_jax.config.loading import load_config
+from posebert_jax.models.posebert import build_model
+from posebert_jax.inference.streaming import StreamingRefiner
 
 
 def _interleaved(fa, fb, n):

@@ -16,10 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from posebert_jax.config import apply_overrides, load_config
-from posebert_jax.rotations import rotvec_to_rotmat
-from posebert_jax.skeleton import Skeleton
-from posebert_jax.train import Trainer
+from posebert_jax.config.loading import apply_overrides, load_config
+from posebert_jax.maths.rotations import rotvec_to_rotmat
+from posebert_jax.maths.skeleton import Skeleton
+from posebert_jax.training.train import Trainer
 
 
 def random_batch(model_cfg, B, T, seed=0):

@@ -30,7 +30,7 @@ def _windows(cfg, n: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     T = cfg.data.window
     try:
-        from posebert_jax.store import MotionStore
+        from posebert_jax.data.store import MotionStore
         if cfg.data.representation != "rotations":
             raise ValueError("not a rotation input")
         store = MotionStore.open(cfg.data.store)
@@ -59,8 +59,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    from posebert_jax import export as ex
-    from posebert_jax import numpy_forward as npf
+    from posebert_jax.inference import export as ex
+    from posebert_jax.inference import numpy_forward as npf
     from posebert_jax.cli import main as cli
     model, cfg, source = ex.load_run(args.workdir)
     print(f"work dir {args.workdir}: {source}; model {cfg.model.dim}x{cfg.model.depth}, "
@@ -106,7 +106,7 @@ def main(argv=None) -> int:
         same = all(np.array_equal(np.asarray(back[k]), ref[k]) for k in ("rotmats", "sixd"))
         print(f"load_model({fmt}) vs checkpoint model: {'bit-identical' if same else 'DIFFERENT'}")
 
-    from posebert_jax import onnx_export as ox
+    from posebert_jax.inference import onnx_export as ox
     sess = ox.onnx_session(files["onnx"])
     o = ox.run_onnx(sess, np.nan_to_num(x), mask)
     print(f"ONNX in onnxruntime vs JAX: rotmats max rel err "
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
         print(f"  dynamic window T={T2}, B=2: max rel err "
               f"{ex.max_relative_error(ox.run_onnx(sess, x2, m2)['rotmats'], np.asarray(model(x2, m2)['rotmats'])):.2e}")
 
-    from posebert_jax.official import official_incompatibilities
+    from posebert_jax.inference.official import official_incompatibilities
     bad = official_incompatibilities(cfg.model)
     if bad:
         print("official-pt: not applicable to this model (" + ", ".join(bad) + ")")

@@ -23,10 +23,11 @@ import os
 
 import numpy as np
 
-from posebert_jax import baselines, metrics
-from posebert_jax import np_rotations as npr
-from posebert_jax import tasks
-from posebert_jax.evaluate import load_sequence_model
+from posebert_jax.evaluation import baselines
+from posebert_jax.evaluation import metrics
+from posebert_jax.maths import np_rotations as npr
+from posebert_jax.evaluation import tasks
+from posebert_jax.evaluation.evaluate import load_sequence_model
 
 
 def main(argv=None) -> int:

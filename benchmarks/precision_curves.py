@@ -20,11 +20,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from posebert_jax import bench
-from posebert_jax.config import apply_overrides, load_config
-from posebert_jax.data import make_train_dataset
-from posebert_jax.store import MotionStore
-from posebert_jax.train import Trainer, resolve_model_config
+from posebert_jax.bench import train_step as bench
+from posebert_jax.config.loading import apply_overrides, load_config
+from posebert_jax.data.pipeline import make_train_dataset
+from posebert_jax.data.store import MotionStore
+from posebert_jax.training.train import Trainer, resolve_model_config
 
 
 def curve(cfg, store, steps: int, dropout_seed: int) -> tuple[np.ndarray, float]:

@@ -18,11 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from posebert_jax import baselines, metrics
-from posebert_jax.evaluate import positions_from_rotmats
-from posebert_jax.masking import rotation_noise
-from posebert_jax.refine import load_refine_model
-from posebert_jax.store import MotionStore
+from posebert_jax.evaluation import baselines
+from posebert_jax.evaluation import metrics
+from posebert_jax.evaluation.evaluate import positions_from_rotmats
+from posebert_jax.data.masking import rotation_noise
+from posebert_jax.inference.refine import load_refine_model
+from posebert_jax.data.store import MotionStore
 
 
 def main():

@@ -17,11 +17,12 @@ import time
 
 import numpy as np
 
-from posebert_jax import baselines, metrics
-from posebert_jax.evaluate import positions_from_rotmats, split_rotmats
-from posebert_jax.masking import rotation_noise
-from posebert_jax.refine import RefineOptions, gap_structure, load_refine_model, refine_rotmats
-from posebert_jax.store import MotionStore
+from posebert_jax.evaluation import baselines
+from posebert_jax.evaluation import metrics
+from posebert_jax.evaluation.evaluate import positions_from_rotmats, split_rotmats
+from posebert_jax.data.masking import rotation_noise
+from posebert_jax.inference.refine import RefineOptions, gap_structure, load_refine_model, refine_rotmats
+from posebert_jax.data.store import MotionStore
 
 RAW = RefineOptions(reject_outliers=False, long_gap=10 ** 9, noise_fallback=False)
 
@@ -81,7 +82,7 @@ def error_models():
     out["frozen joint 60f +0.02"] = frozen
 
     def flips(rng, R):  # a limb rotated by a large random angle on single (frame, joint)s
-        from posebert_jax.masking import perturb_random_joints
+        from posebert_jax.data.masking import perturb_random_joints
         return perturb_random_joints(rng, rotation_noise(rng, R, 0.02), 0.02, 1.0), \
             np.ones(F_(R), bool)
     out["joint flips 2% 1rad +0.02"] = flips

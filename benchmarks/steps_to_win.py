@@ -47,12 +47,12 @@ def main(argv=None) -> dict:
     a = p.parse_args(argv)
 
     import jax
-    from posebert_jax.config import apply_overrides, load_config
-    from posebert_jax.evaluate import DENOISE, FILL, evaluate_sequences, split_rotmats
-    from posebert_jax.bench import jax_matmul_peak
-    from posebert_jax.checkpoint import RunCheckpointer
-    from posebert_jax.sources.lafan import ensure_lafan
-    from posebert_jax.train import TrainState, train_and_evaluate
+    from posebert_jax.config.loading import apply_overrides, load_config
+    from posebert_jax.evaluation.evaluate import DENOISE, FILL, evaluate_sequences, split_rotmats
+    from posebert_jax.bench.train_step import jax_matmul_peak
+    from posebert_jax.training.checkpoint import RunCheckpointer
+    from posebert_jax.data.sources.lafan import ensure_lafan
+    from posebert_jax.training.train import TrainState, train_and_evaluate
 
     peak = jax_matmul_peak(4096, "float32", 5)
     store = ensure_lafan(None)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from posebert_jax.sources.amass_fixture import write_amass_fixture
+from posebert_jax.data.sources.amass_fixture import write_amass_fixture
 
 
 def main(argv=None) -> int:

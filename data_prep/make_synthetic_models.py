@@ -3,8 +3,8 @@
     python data_prep/make_synthetic_models.py --out DIR [--seed 0] [--format pkl npz]
 
 writes DIR/SMPL_SYNTHETIC.{pkl,npz} and DIR/MANO_RIGHT_SYNTHETIC.{pkl,npz}, readable by
-`posebert_jax.body_model.load_body_model` like the real (licence-gated) SMPL / MANO files.
-See posebert_jax/synthetic_models.py for what the files contain.
+`posebert_jax.models.body_model.load_body_model` like the real (licence-gated) SMPL / MANO files.
+See posebert_jax/data/synthetic_models.py for what the files contain.
 """
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ import os
 import sys
 
 try:
-    from posebert_jax.synthetic_models import write_synthetic_mano, write_synthetic_smpl
+    from posebert_jax.data.synthetic_models import write_synthetic_mano, write_synthetic_smpl
 except ImportError:  # run from a checkout without the package installed
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-    from posebert_jax.synthetic_models import write_synthetic_mano, write_synthetic_smpl
+    from posebert_jax.data.synthetic_models import write_synthetic_mano, write_synthetic_smpl
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -92,7 +92,7 @@ FIXED = {"train.steps": 1200, "train.eval_every": 200, "train.time_limit_s": 0.0
 
 def _as_dict(overrides: list[str]) -> dict:
     """["k=v", ...] -> {k: v} as --set parses them (a later repeat of a key wins, as there)."""
-    from posebert_jax.config import _parse_value
+    from posebert_jax.config.loading import _parse_value
     return {k: _parse_value(v) for k, _, v in (o.partition("=") for o in overrides)}
 
 

@@ -6,7 +6,7 @@
 Measures: the spread of the test denoise / fill MPJPE (mm) over 4 seeds at each of 2 learning
 rates (peak of the preset's warmup-cosine schedule), 1200 steps each. The points differ only in
 values a vmapped program lets differ (seed, lr), so `--vmap 8` trains all 8 in one program
-(posebert_jax.multirun; on a 2-core CPU that measured *slower* than lone runs, 0.6-0.85x, so
+(posebert_jax.training.multirun; on a 2-core CPU that measured *slower* than lone runs, 0.6-0.85x, so
 prefer `--jobs` there; vmap is meant for accelerators). Read an ablation's gap against this
 spread. Not in the paper (it reports
 single runs).

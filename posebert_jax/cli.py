@@ -19,7 +19,7 @@ import sys
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    from posebert_jax.configs import names  # the preset files themselves (cheap: no imports)
+    from posebert_jax.config.presets import names  # the preset files themselves (cheap: no imports)
     p.add_argument("--config", default="lafan",
                    help=f"a preset ({', '.join(names())}), a .py file with get_config(), or a "
                         "saved config.json (default: %(default)s)")
@@ -30,15 +30,15 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 
 def _resolved_config(args):
-    from posebert_jax.config import apply_overrides, load_config
+    from posebert_jax.config.loading import apply_overrides, load_config
     return apply_overrides(load_config(args.config), args.overrides)
 
 
 def cmd_train(args) -> int:
-    from posebert_jax.parallel import initialize_distributed
+    from posebert_jax.training.parallel import initialize_distributed
     initialize_distributed(args.coordinator, args.num_processes, args.process_id,
                            auto=args.distributed)  # before any JAX computation; no-op alone
-    from posebert_jax.train import train_and_evaluate
+    from posebert_jax.training.train import train_and_evaluate
     cfg = _resolved_config(args)
     res = train_and_evaluate(cfg, args.workdir, progress=not args.no_progress)
     print(f"trained {res['steps']} steps in {res['seconds']:.0f}s "
@@ -54,7 +54,7 @@ def param_table(model_cfg) -> tuple[int, dict[str, int]]:
     import jax
     from flax import nnx
 
-    from posebert_jax.model import build_model
+    from posebert_jax.models.posebert import build_model
     abstract = nnx.eval_shape(lambda: build_model(model_cfg, nnx.Rngs(0)))
     groups: dict[str, int] = {}
     for path, leaf in jax.tree_util.tree_leaves_with_path(nnx.state(abstract, nnx.Param)):
@@ -66,7 +66,7 @@ def param_table(model_cfg) -> tuple[int, dict[str, int]]:
 def cmd_info(args) -> int:
     import json
 
-    from posebert_jax.config import to_dict
+    from posebert_jax.config.loading import to_dict
     cfg = _resolved_config(args)
     m = cfg.model
     print(f"config {cfg.name}: {'PoseBERT' if m.arch == 'posebert' else 'bi-GRU'} D={m.dim} L={m.depth} heads={m.num_heads}x{m.head_dim} "
@@ -82,15 +82,15 @@ def cmd_info(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from posebert_jax.tasks import evaluate_command
+    from posebert_jax.evaluation.tasks import evaluate_command
     return evaluate_command(args)
 
 
 def cmd_data(args) -> int:
     import time
 
-    from posebert_jax import data as data_lib
-    from posebert_jax.store import MotionStore
+    from posebert_jax.data import pipeline as data_lib
+    from posebert_jax.data.store import MotionStore
     cfg = _resolved_config(args)
     store = MotionStore.open(cfg.data.store)
     print(f"store {store.path}: {store.num_frames} frames, {store.num_joints} joints, "
@@ -117,27 +117,27 @@ def cmd_data(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from posebert_jax.sweep import main as sweep_main
+    from posebert_jax.sweeps.sweep import main as sweep_main
     return sweep_main(args)
 
 
 def cmd_bench(args) -> int:
-    from posebert_jax.bench import run
+    from posebert_jax.bench.train_step import run
     return run(args)
 
 
 def cmd_refine(args) -> int:
-    from posebert_jax.refine import run_cli
+    from posebert_jax.inference.refine import run_cli
     return run_cli(args)
 
 
 def cmd_export(args) -> int:
-    from posebert_jax.export import run_export_cli
+    from posebert_jax.inference.export import run_export_cli
     return run_export_cli(args)
 
 
 def cmd_import_official(args) -> int:
-    from posebert_jax.export import run_import_cli
+    from posebert_jax.inference.export import run_import_cli
     return run_import_cli(args)
 
 
@@ -150,14 +150,14 @@ def cmd_demo(args) -> int:
 
 
 def cmd_prepare(args) -> int:
-    from posebert_jax.sources.jobs import run_prepare
+    from posebert_jax.data.sources.jobs import run_prepare
     logging.captureWarnings(True)  # the readers' MocapWarnings go through logging too
     return run_prepare(args)
 
 
 def _add_prepare_parsers(subparsers) -> None:
-    """The ``prepare SOURCE`` sub-commands (bodies in posebert_jax/sources/jobs.py)."""
-    from posebert_jax.sources.splits import LAFAN_GAP
+    """The ``prepare SOURCE`` sub-commands (bodies in posebert_jax/data/sources/jobs.py)."""
+    from posebert_jax.data.sources.splits import LAFAN_GAP
 
     def common(p, *, out_help: str):
         p.add_argument("--out", default=None, help=out_help)
@@ -289,14 +289,14 @@ def build_parser() -> argparse.ArgumentParser:
                                    "in-betweening (and MPVPE with --body-model), PoseBERT against "
                                    "the baselines; writes report.md, report.json and plots into "
                                    "the work dir (or --out).")
-    from posebert_jax.tasks import add_evaluate_arguments
+    from posebert_jax.evaluation.tasks import add_evaluate_arguments
     add_evaluate_arguments(p)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("refine", help="refine a motion file (.npz / .bvh) with a trained model",
                        description="Denoise and fill a per-frame estimator's output: every frame "
                                    "filled, same keys / hierarchy out; prints the per-frame cost.")
-    from posebert_jax.refine import add_refine_arguments
+    from posebert_jax.inference.refine import add_refine_arguments
     add_refine_arguments(p)
     p.set_defaults(func=cmd_refine)
 
@@ -305,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Write a trained run's weights as float32 arrays with stable "
                                    "names and the config as JSON (README, 'Exported weights'), "
                                    "an ONNX inference graph, or the official demo's state dict.")
-    from posebert_jax.export import add_export_arguments, add_import_arguments
+    from posebert_jax.inference.export import add_export_arguments, add_import_arguments
     add_export_arguments(p)
     p.set_defaults(func=cmd_export)
 
@@ -333,14 +333,14 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Each point of the study trains in its own work dir and process "
                                    "(finished ones skipped, interrupted ones resumed), is scored on "
                                    "the test split, and lands in OUT/results.md|csv|png.")
-    from posebert_jax.sweep import add_arguments as add_sweep_arguments
+    from posebert_jax.sweeps.sweep import add_arguments as add_sweep_arguments
     add_sweep_arguments(p)
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("bench", help="time our train step against a PyTorch twin (same model), "
                                      "side by side; --json writes the records",
                        description="Needs the optional extra: pip install 'posebert-jax[bench]'.")
-    from posebert_jax.bench import add_arguments as add_bench_arguments
+    from posebert_jax.bench.train_step import add_arguments as add_bench_arguments
     add_bench_arguments(p)
     p.set_defaults(func=cmd_bench)
 
@@ -360,14 +360,14 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    from posebert_jax.body_model import BodyModelFormatError
-    from posebert_jax.checkpoint import CheckpointError
-    from posebert_jax.config import ConfigError
-    from posebert_jax.motion import MocapFormatError
-    from posebert_jax.sources.fetch import FetchError
-    from posebert_jax.store import StoreError
-    from posebert_jax.sweep import StudyError
-    from posebert_jax.workdir import WorkdirBusy
+    from posebert_jax.models.body_model import BodyModelFormatError
+    from posebert_jax.training.checkpoint import CheckpointError
+    from posebert_jax.config.loading import ConfigError
+    from posebert_jax.formats.motion import MocapFormatError
+    from posebert_jax.data.sources.fetch import FetchError
+    from posebert_jax.data.store import StoreError
+    from posebert_jax.sweeps.sweep import StudyError
+    from posebert_jax.training.workdir import WorkdirBusy
     known = (StudyError, ConfigError, CheckpointError, StoreError, FetchError, MocapFormatError,
              BodyModelFormatError, FileNotFoundError, WorkdirBusy, FloatingPointError)
     try:

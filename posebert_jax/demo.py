@@ -20,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from posebert_jax.config import apply_overrides, load_config, save_config
-from posebert_jax.evaluate import (DENOISE, FILL, evaluate_sequences, format_table,
+from posebert_jax.config.loading import apply_overrides, load_config, save_config
+from posebert_jax.evaluation.evaluate import (DENOISE, FILL, evaluate_sequences, format_table,
                                    make_task_input, predict_sequence, split_rotmats)
-from posebert_jax.sources.lafan import ensure_lafan
-from posebert_jax.representations import rotations_to_input
-from posebert_jax.train import train_and_evaluate
+from posebert_jax.data.sources.lafan import ensure_lafan
+from posebert_jax.data.representations import rotations_to_input
+from posebert_jax.training.train import train_and_evaluate
 
 log = logging.getLogger(__name__)
 
@@ -75,8 +75,8 @@ def plot_example(clean, skeleton, predict_fn, window, path: Path, *, frames=120)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from posebert_jax.baselines import savgol_baseline
-    from posebert_jax.evaluate import positions_from_rotmats
+    from posebert_jax.evaluation.baselines import savgol_baseline
+    from posebert_jax.evaluation.evaluate import positions_from_rotmats
     clean = clean[:frames]
     noisy, mask = make_task_input(clean, DENOISE)
     pred = predict_sequence(predict_fn, rotations_to_input(noisy).astype(np.float32), mask,
@@ -147,8 +147,8 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
                     "test2.bvh[2825:3945] (never trained on), cross_clip = all of test2.bvh, "
                     "evaluated with the model trained without test2.bvh",
     }
-    from posebert_jax.evaluate import sequence_model
-    from posebert_jax.tasks import quick_tasks
+    from posebert_jax.evaluation.evaluate import sequence_model
+    from posebert_jax.evaluation.tasks import quick_tasks
     quick = quick_tasks(sequence_model(main["trainer"], main["params"], main["config"], sk), store)
     report.update({k: v for k, v in quick.items() if k.startswith(("drop_curve", "future", "inbetween"))})
     report["seconds"] = round(time.perf_counter() - t0, 1)
@@ -160,7 +160,7 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
     md = (f"# PoseBERT demo on LAFAN1\n\n{format_table(report)}\n\nMPJPE in mm. {report['protocol']}.\n\n"
           f"Training: {json.dumps(report['training'])}\n\n![loss](loss_curves.png)\n\n"
           f"![example](example.png)\n")
-    from posebert_jax.reports import drop_table, future_table, inbetween_table
+    from posebert_jax.evaluation.reports import drop_table, future_table, inbetween_table
     md += (f"\n## Main model: frame-drop curve (0.05 rad noise)\n\n{drop_table(report['drop_curve'])}\n"
            f"\n## Main model: future prediction from {report['future_info']['observed']} noisy "
            f"frames\n\n{future_table(report['future'])}\n"

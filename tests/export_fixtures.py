@@ -3,8 +3,8 @@ import jax
 import numpy as np
 from flax import nnx
 
-from posebert_jax.model import PoseBERT
-from posebert_jax.np_rotations import rotmat_to_sixd, rotvec_to_rotmat
+from posebert_jax.models.posebert import PoseBERT
+from posebert_jax.maths.np_rotations import rotmat_to_sixd, rotvec_to_rotmat
 
 
 def perturbed_model(cfg, seed: int = 0, scale: float = 0.05) -> PoseBERT:
@@ -55,7 +55,7 @@ def torch_twin_outputs(model, x, mask) -> dict:
     (Callers skip first when torch is absent.)"""
     import torch
 
-    from posebert_jax.torch_twin import TorchPoseBERT, load_jax_params
+    from posebert_jax.bench.torch_twin import TorchPoseBERT, load_jax_params
     twin = TorchPoseBERT(model.cfg)
     load_jax_params(twin, nnx.split(model, nnx.Param)[1])
     twin.eval()

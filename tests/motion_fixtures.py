@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from posebert_jax.skeleton import Skeleton
-from posebert_jax.store import write_store
+from posebert_jax.maths.skeleton import Skeleton
+from posebert_jax.data.store import write_store
 
 TINY_SKELETON = Skeleton(
     names=("Hips", "Spine", "LeftLeg", "RightLeg"),

@@ -4,10 +4,10 @@ import pytest
 from scipy.spatial.transform import Rotation as Rot
 from scipy.spatial.transform import Slerp
 
-from posebert_jax import augment as A
-from posebert_jax import np_rotations as npr
-from posebert_jax import representations as rep
-from posebert_jax.skeleton import SMPL_JOINT_NAMES, SMPL_PARENTS
+from posebert_jax.data import augment as A
+from posebert_jax.maths import np_rotations as npr
+from posebert_jax.data import representations as rep
+from posebert_jax.maths.skeleton import SMPL_JOINT_NAMES, SMPL_PARENTS
 from motion_fixtures import ref_fk
 
 

@@ -5,7 +5,7 @@ import pytest
 import scipy.signal
 from scipy.spatial.transform import Rotation
 
-from posebert_jax import baselines as B
+from posebert_jax.evaluation import baselines as B
 from motion_fixtures import qr_orthonormalise
 
 

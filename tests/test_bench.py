@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from posebert_jax import bench
-from posebert_jax.configs import model_preset
-from posebert_jax.model import PoseBERT
+from posebert_jax.bench import train_step as bench
+from posebert_jax.config.presets import model_preset
+from posebert_jax.models.posebert import PoseBERT
 
 torch = pytest.importorskip("torch", reason="the PyTorch twin needs the optional 'bench' extra")
-from posebert_jax.torch_twin import TorchPoseBERT, TorchTrainStep, load_jax_params  # noqa: E402
+from posebert_jax.bench.torch_twin import TorchPoseBERT, TorchTrainStep, load_jax_params  # noqa: E402
 
 # Every optional path of the architecture the twin mirrors, at tiny sizes.
 VARIANTS = {
@@ -64,8 +64,8 @@ def test_twin_rejects_weights_that_do_not_fit():
 def test_twin_train_step_matches_ours_without_dropout():
     """One deterministic step (dropout 0) with the position loss, clipping and Adam:
     the same loss and the same updated parameters."""
-    from posebert_jax.config import apply_overrides, load_config
-    from posebert_jax.train import Trainer
+    from posebert_jax.config.loading import apply_overrides, load_config
+    from posebert_jax.training.train import Trainer
     cfg = apply_overrides(load_config("tiny"), ["model.dropout=0.0", "train.position_weight=2.0",
                                                 "optim.clip_norm=0.5", "optim.lr=0.01"])
     sk = bench.chain_skeleton(cfg.model.num_joints)
@@ -93,8 +93,8 @@ def test_flop_count_agrees_with_xla(preset, B, T):
     """The analytic count is matmul FLOPs; XLA adds the elementwise work, a few percent at
     these sizes (more at the tiny preset's narrow layers). Without dropout: XLA counts the
     ~100 integer ops per element of the dropout's Threefry hash as FLOPs too."""
-    from posebert_jax.config import load_config
-    from posebert_jax.train import Trainer
+    from posebert_jax.config.loading import load_config
+    from posebert_jax.training.train import Trainer
     cfg = load_config(preset)
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dropout=0.0))
     tr = Trainer(cfg, cfg.model, bench.chain_skeleton(cfg.model.num_joints))

@@ -10,11 +10,11 @@ import pytest
 from flax import nnx
 from motion_fixtures import write_tiny_store
 
-from posebert_jax.bigru import BiGRU, BiGRULayer
-from posebert_jax.config import apply_overrides, load_config
-from posebert_jax.model import PoseBERT, PoseBERTConfig, build_model, count_params
-from posebert_jax.store import MotionStore
-from posebert_jax.train import Trainer, resolve_model_config, train_and_evaluate
+from posebert_jax.models.bigru import BiGRU, BiGRULayer
+from posebert_jax.config.loading import apply_overrides, load_config
+from posebert_jax.models.posebert import PoseBERT, PoseBERTConfig, build_model, count_params
+from posebert_jax.data.store import MotionStore
+from posebert_jax.training.train import Trainer, resolve_model_config, train_and_evaluate
 
 
 def _sig(x):
@@ -120,7 +120,7 @@ def test_bigru_trains_with_the_same_pipeline(store_path, tmp_path):
     store = MotionStore.open(store_path)
     trainer = Trainer(cfg, resolve_model_config(cfg, store))
     assert isinstance(trainer.model(trainer.init_params), BiGRU)
-    from posebert_jax import data as data_lib
+    from posebert_jax.data import pipeline as data_lib
     ds = data_lib.make_train_dataset(store, "train", window=8, batch_size=8, seed=0,
                                      data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=cfg.augment)
     batch = {k: jnp.asarray(v) for k, v in next(iter(ds)).items()}
@@ -134,7 +134,7 @@ def test_bigru_trains_with_the_same_pipeline(store_path, tmp_path):
     # The whole loop (checkpoints, load_trained) works for it too.
     res = train_and_evaluate(apply_overrides(cfg, ["train.steps=4", "train.eval_every=0"]),
                              tmp_path / "run", store=store, progress=False)
-    from posebert_jax.train import load_trained
+    from posebert_jax.training.train import load_trained
     tr, p, c = load_trained(tmp_path / "run")
     assert c.model.arch == "bigru" and isinstance(tr.model(p), BiGRU)
     assert res["steps"] == 4

@@ -1,8 +1,8 @@
 """SMPL / MANO loading and LBS, checked against an independent NumPy implementation.
 
-The model files are the synthetic ones of posebert_jax.synthetic_models (exact real layout);
+The model files are the synthetic ones of posebert_jax.data.synthetic_models (exact real layout);
 the NumPy reference reads the .npz with np.load and uses SciPy rotations, its own 4x4 FK loop
-and its own skinning, so it shares no code with posebert_jax.body_model.
+and its own skinning, so it shares no code with posebert_jax.models.body_model.
 """
 import importlib.util
 import pickle
@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from posebert_jax import body_model as bm
-from posebert_jax import body_model_io as bmio
-from posebert_jax.skeleton import (MANO_KEYPOINT_NAMES, MANO_KEYPOINTS_TO_OPENPOSE, MANO_PARENTS,
+from posebert_jax.models import body_model as bm
+from posebert_jax.formats import body_model_io as bmio
+from posebert_jax.maths.skeleton import (MANO_KEYPOINT_NAMES, MANO_KEYPOINTS_TO_OPENPOSE, MANO_PARENTS,
                                    SMPL_JOINT_NAMES, SMPL_PARENTS)
-from posebert_jax.synthetic_models import write_synthetic_mano, write_synthetic_smpl
+from posebert_jax.data.synthetic_models import write_synthetic_mano, write_synthetic_smpl
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -197,7 +197,7 @@ def test_chumpy_expression_without_value_is_rejected(tmp_path, files):
     stub.__setstate__({"a": 1})
     d["shapedirs"] = stub
     # Re-pickle with the stub recorded as a chumpy class.
-    from posebert_jax import synthetic_models as sm
+    from posebert_jax.data import synthetic_models as sm
     bmio._ChumpyStub.__module__, old = "chumpy.ch", bmio._ChumpyStub.__module__
     bmio._ChumpyStub.__qualname__, oldq = "Ch", bmio._ChumpyStub.__qualname__
     try:
@@ -268,7 +268,7 @@ def test_lbs_grad_vmap_and_bad_inputs(smpl):
 
 
 def test_body_model_skeleton_fk_matches_lbs_joints(smpl):
-    from posebert_jax.kinematics import forward_kinematics
+    from posebert_jax.maths.kinematics import forward_kinematics
     rng = np.random.default_rng(3)
     betas = rng.normal(size=10).astype(np.float32)
     rotmats = Rotation.from_rotvec(rng.normal(scale=0.5, size=(24, 3))).as_matrix()

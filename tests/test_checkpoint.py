@@ -6,8 +6,8 @@ import logging
 import pytest
 from train_fixtures import rows, same_arrays, shared_trainer, store_path, tiny_cfg, trainer_cache  # noqa: F401
 
-from posebert_jax.checkpoint import CheckpointError, RunCheckpointer, verify
-from posebert_jax.train import load_trained, train_and_evaluate
+from posebert_jax.training.checkpoint import CheckpointError, RunCheckpointer, verify
+from posebert_jax.training.train import load_trained, train_and_evaluate
 
 COMMON = ["train.eval_every=0", "ckpt.every=4", "ckpt.keep=2", "train.log_every=2"]
 
@@ -33,7 +33,7 @@ def _zero_block(path, n=64):
 @pytest.fixture(scope="module")
 def uninterrupted(store_path, trainer_cache, tmp_path_factory):  # noqa: F811
     mp = pytest.MonkeyPatch()
-    import posebert_jax.train as train_mod
+    import posebert_jax.training.train as train_mod
     mp.setattr(train_mod, "Trainer", trainer_cache)
     res = train_and_evaluate(tiny_cfg(store_path, "train.steps=12", *COMMON),
                              tmp_path_factory.mktemp("ref") / "run", progress=False)
@@ -112,8 +112,8 @@ def test_checkpoint_without_manifest_is_refused(store_path, tmp_path, shared_tra
 def test_a_config_field_added_after_the_checkpoint_counts_as_its_default(tmp_path):
     """A checkpoint written before a config field existed lacks that key: it had the default
     behaviour, so it stays resumable; a key it has with another value is still a mismatch."""
-    from posebert_jax.checkpoint import _check_compatible
-    from posebert_jax.config import Config, apply_overrides, to_dict
+    from posebert_jax.training.checkpoint import _check_compatible
+    from posebert_jax.config.loading import Config, apply_overrides, to_dict
     now = to_dict(Config())
     old = to_dict(Config())
     del old["train"]["precision"]            # written by a version without train.precision

@@ -5,9 +5,9 @@ import errno
 import pytest
 from train_fixtures import shared_trainer, store_path, tiny_cfg, trainer_cache  # noqa: F401
 
-import posebert_jax.checkpoint as ckpt_mod
-import posebert_jax.train as train_mod
-import posebert_jax.workdir as workdir_mod
+import posebert_jax.training.checkpoint as ckpt_mod
+import posebert_jax.training.train as train_mod
+import posebert_jax.training.workdir as workdir_mod
 from posebert_jax.cli import main
 
 
@@ -68,7 +68,7 @@ def test_non_finite_floats_are_refused(setting, capsys):
 def test_non_finite_float_in_a_json_config_names_the_file(tmp_path, capsys):
     import json
 
-    from posebert_jax.config import load_config, to_dict
+    from posebert_jax.config.loading import load_config, to_dict
     d = to_dict(load_config("tiny"))
     d["optim"]["lr"] = float("nan")
     path = tmp_path / "c.json"

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from posebert_jax.config import (PRESETS, Config, ConfigError, apply_overrides, from_dict,
+from posebert_jax.config.loading import (PRESETS, Config, ConfigError, apply_overrides, from_dict,
                                  load_config, save_config, to_dict)
 
 
@@ -53,7 +53,7 @@ def test_unknown_keys_in_a_file_are_errors(tmp_path):
 
 def test_python_config_file(tmp_path):
     (tmp_path / "exp.py").write_text(
-        "from posebert_jax.config import load_config, apply_overrides\n"
+        "from posebert_jax.config.loading import load_config, apply_overrides\n"
         "def get_config():\n    return apply_overrides(load_config('tiny'), ['train.steps=3'])\n")
     assert load_config(str(tmp_path / "exp.py")).train.steps == 3
     assert from_dict(Config, to_dict(load_config("tiny"))) == load_config("tiny")
@@ -62,7 +62,7 @@ def test_python_config_file(tmp_path):
 def test_the_preset_registry_is_the_configs_package():
     from pathlib import Path
 
-    import posebert_jax.configs as configs
+    import posebert_jax.config.presets as configs
     files = sorted(p.stem for p in Path(configs.__file__).parent.glob("*.py") if not p.stem.startswith("_"))
     assert list(configs.names()) == files and set(PRESETS) == set(files)
     assert configs.model_preset("tiny") == load_config("tiny").model

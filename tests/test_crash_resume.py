@@ -16,11 +16,11 @@ from pathlib import Path
 import pytest
 from train_fixtures import rows, same_arrays, store_path, trainer_cache  # noqa: F401
 
-import posebert_jax.checkpoint as ckpt_mod
-import posebert_jax.train as train_mod
-import posebert_jax.workdir as workdir_mod
-from posebert_jax.config import apply_overrides, load_config
-from posebert_jax.train import load_trained, train_and_evaluate
+import posebert_jax.training.checkpoint as ckpt_mod
+import posebert_jax.training.train as train_mod
+import posebert_jax.training.workdir as workdir_mod
+from posebert_jax.config.loading import apply_overrides, load_config
+from posebert_jax.training.train import load_trained, train_and_evaluate
 
 # A noisy tiny run that early-stops with its best validation between two checkpoints: resuming
 # from the checkpoint before the best with the best loss read from best/ (the old bug) stopped

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as Rot
 
-from posebert_jax import data as D
-from posebert_jax import np_rotations as npr
-from posebert_jax import representations as rep
-from posebert_jax.augment import AugmentConfig
-from posebert_jax.masking import MaskConfig
-from posebert_jax.skeleton import Skeleton
-from posebert_jax.store import MotionStore, write_store
+from posebert_jax.data import pipeline as D
+from posebert_jax.maths import np_rotations as npr
+from posebert_jax.data import representations as rep
+from posebert_jax.data.augment import AugmentConfig
+from posebert_jax.data.masking import MaskConfig
+from posebert_jax.maths.skeleton import Skeleton
+from posebert_jax.data.store import MotionStore, write_store
 
 NAMES = ("Hips", "LeftUpLeg", "LeftLeg", "RightUpLeg", "RightLeg", "Spine", "Neck",
          "LeftShoulder", "LeftArm", "RightShoulder", "RightArm")
@@ -213,7 +213,7 @@ def test_windows_and_sequence_selection():
 
 
 def test_on_disk_store_and_pickling(tmp_path):
-    from posebert_jax.store import MotionStore, write_store
+    from posebert_jax.data.store import MotionStore, write_store
     seqs = make_sequences((40, 20), ("train", "train"))
     path = write_store(tmp_path / "s", name="t", skeleton=Skeleton(NAMES, PARENTS, OFFSETS),
                        fps=30, sequences=seqs, source="test")

@@ -7,10 +7,10 @@ import pytest
 from motion_fixtures import TINY_SKELETON, smooth_motion, write_tiny_store
 
 from posebert_jax.cli import main
-from posebert_jax.evaluate import (DENOISE, FILL, TaskSpec, drop_mask, evaluate_sequences,
+from posebert_jax.evaluation.evaluate import (DENOISE, FILL, TaskSpec, drop_mask, evaluate_sequences,
                                    make_task_input, predict_sequence, window_starts)
-from posebert_jax.np_rotations import sixd_to_rotmat
-from posebert_jax.representations import rotations_to_input
+from posebert_jax.maths.np_rotations import sixd_to_rotmat
+from posebert_jax.data.representations import rotations_to_input
 
 
 @pytest.mark.parametrize("n, window, stride", [(5, 8, 4), (8, 8, 4), (37, 8, 4), (100, 16, 8)])

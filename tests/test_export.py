@@ -14,10 +14,10 @@ import pytest
 from export_fixtures import jit_forward, perturbed_model, random_inputs
 from motion_fixtures import write_tiny_store
 
-from posebert_jax import export as ex
-from posebert_jax import numpy_forward as npf
-from posebert_jax.configs import model_preset, names as preset_names
-from posebert_jax.np_rotations import rotmat_to_sixd, rotvec_to_rotmat
+from posebert_jax.inference import export as ex
+from posebert_jax.inference import numpy_forward as npf
+from posebert_jax.config.presets import model_preset, names as preset_names
+from posebert_jax.maths.np_rotations import rotmat_to_sixd, rotvec_to_rotmat
 
 TOL = 1e-5
 
@@ -291,8 +291,8 @@ def test_nothing_is_written_on_failure_and_existing_files_are_kept(tmp_path, goo
 # ------------------------------------------------------------------------------ runs + CLI
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    from posebert_jax.config import apply_overrides, load_config
-    from posebert_jax.train import train_and_evaluate
+    from posebert_jax.config.loading import apply_overrides, load_config
+    from posebert_jax.training.train import train_and_evaluate
     store = write_tiny_store(tmp_path_factory.mktemp("store") / "tiny")
     cfg = apply_overrides(load_config("tiny"), [f"data.store={store!r}", "train.steps=4",
                                                 "train.eval_every=2", "ckpt.every=2",
@@ -309,7 +309,7 @@ def _cli(*args):
 
 
 def test_cli_exports_a_run_that_matches_the_trained_params(run_dir, tmp_path, capsys):
-    from posebert_jax.train import load_trained
+    from posebert_jax.training.train import load_trained
     trainer, params, cfg = load_trained(run_dir)
     out = tmp_path / "w.npz"
     assert _cli("export", run_dir, "--out", out) == 0
@@ -332,7 +332,7 @@ def test_cli_exports_a_run_that_matches_the_trained_params(run_dir, tmp_path, ca
 
 
 def test_cli_exports_a_chosen_step_and_a_checkpoint_folder(run_dir, tmp_path):
-    from posebert_jax.checkpoint import RunCheckpointer
+    from posebert_jax.training.checkpoint import RunCheckpointer
     steps = RunCheckpointer(run_dir, read_only=True).steps()
     assert len(steps) >= 2
     first = steps[0]

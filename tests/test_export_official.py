@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from export_fixtures import jit_forward, perturbed_model, random_inputs
 
-from posebert_jax import export as ex
-from posebert_jax import numpy_forward as npf
-from posebert_jax import official
-from posebert_jax.configs import model_preset
-from posebert_jax.model import PoseBERTConfig
+from posebert_jax.inference import export as ex
+from posebert_jax.inference import numpy_forward as npf
+from posebert_jax.inference import official
+from posebert_jax.config.presets import model_preset
+from posebert_jax.models.posebert import PoseBERTConfig
 
 torch = pytest.importorskip("torch", reason="torch is the optional `official` extra")
 nn = torch.nn
@@ -102,7 +102,7 @@ def _twin(shared=True, seed=0, in_dim=24 * 6, joints=24, dim=32, depth=3, heads=
           mlp=48):
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    from posebert_jax.np_rotations import rotmat_to_sixd, rotvec_to_rotmat
+    from posebert_jax.maths.np_rotations import rotmat_to_sixd, rotvec_to_rotmat
     init = rotmat_to_sixd(rotvec_to_rotmat(0.3 * rng.normal(size=(joints, 3)))).reshape(-1)
     twin = OfficialTwin(in_dim, joints, dim, depth, heads, dim_head, mlp, shared,
                         init.astype(np.float32)).eval()

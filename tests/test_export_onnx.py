@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from export_fixtures import jit_forward, perturbed_model, random_inputs
 
-from posebert_jax import export as ex
-from posebert_jax.configs import model_preset
+from posebert_jax.inference import export as ex
+from posebert_jax.config.presets import model_preset
 
 pytest.importorskip("jax2onnx", reason="jax2onnx is the optional `onnx` extra")
 pytest.importorskip("onnxruntime", reason="onnxruntime is the optional `onnx` extra")
-from posebert_jax import onnx_export as ox  # noqa: E402
+from posebert_jax.inference import onnx_export as ox  # noqa: E402
 
 TOL = 1e-4
 

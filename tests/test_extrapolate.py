@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from posebert_jax.configs import model_preset
-from posebert_jax.model import PoseBERT, extrapolate_ends
+from posebert_jax.config.presets import model_preset
+from posebert_jax.models.posebert import PoseBERT, extrapolate_ends
 
 B, T, J = 4, 12, 4
 
@@ -92,8 +92,8 @@ def _mid_model(seed=0):
 
 
 def test_numpy_forward_follows_the_extrapolation():
-    from posebert_jax import export as ex
-    from posebert_jax import numpy_forward as npf
+    from posebert_jax.inference import export as ex
+    from posebert_jax.inference import numpy_forward as npf
     model, x, m = _mid_model()
     arrays, config = ex.make_export(model, window=T, representation="rotations")
     assert config["model"]["extrapolate"] == 0.8
@@ -112,8 +112,8 @@ def test_torch_twin_follows_the_extrapolation():
 def test_onnx_graph_follows_the_extrapolation(tmp_path):
     pytest.importorskip("jax2onnx", reason="jax2onnx is the optional `onnx` extra")
     pytest.importorskip("onnxruntime", reason="onnxruntime is the optional `onnx` extra")
-    from posebert_jax import export as ex
-    from posebert_jax import onnx_export as ox
+    from posebert_jax.inference import export as ex
+    from posebert_jax.inference import onnx_export as ox
     model, x, m = _mid_model(seed=3)
     sess = ox.onnx_session(ox.export_onnx(model, tmp_path / "m.onnx"))
     got = ox.run_onnx(sess, x[:3], m.astype(np.float32))["rotmats"]
@@ -121,7 +121,7 @@ def test_onnx_graph_follows_the_extrapolation(tmp_path):
 
 
 def test_config_checks_and_the_official_layout_refuses_it():
-    from posebert_jax.official import official_incompatibilities
+    from posebert_jax.inference.official import official_incompatibilities
     for bad in (1.0, -0.1, "0.5"):
         with pytest.raises(ValueError, match="extrapolate"):
             model_preset("tiny", init_from="input", extrapolate=bad)

@@ -1,13 +1,13 @@
-"""posebert_jax.kinematics.forward_kinematics against an independent NumPy implementation."""
+"""posebert_jax.maths.kinematics.forward_kinematics against an independent NumPy implementation."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from posebert_jax import kinematics
-from posebert_jax.kinematics import FK_METHODS, tree_levels
-from posebert_jax.np_rotations import rest_positions
+from posebert_jax.maths import kinematics
+from posebert_jax.maths.kinematics import FK_METHODS, tree_levels
+from posebert_jax.maths.np_rotations import rest_positions
 
 # Jitted (one compile per tree/shape is much cheaper on this CPU than eager op-by-op calls);
 # test_bad_inputs_raise and test_jit_vmap_grad use the plain function.

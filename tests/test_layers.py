@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
-import posebert_jax.model as model_lib
-from posebert_jax import layers
-from posebert_jax.configs import model_preset
+import posebert_jax.models.posebert as model_lib
+from posebert_jax.models import layers
+from posebert_jax.config.presets import model_preset
 
 
 def _np64(x):

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as Rot
 
-from posebert_jax import masking as M
+from posebert_jax.data import masking as M
 
 
 def runs_of_zeros(mask):

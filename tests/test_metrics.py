@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from posebert_jax import metrics as M
+from posebert_jax.evaluation import metrics as M
 
 
 def _rng(seed=0):
@@ -239,7 +239,7 @@ def test_pose_metrics_bad_valid():
 
 
 def test_l2q_hand_case_and_sign_invariance():
-    from posebert_jax.metrics import l2q
+    from posebert_jax.evaluation.metrics import l2q
     gt = np.zeros((2, 2, 4))
     gt[..., 3] = 1.0                                    # identity quaternions (x, y, z, w)
     pred = gt.copy()
@@ -253,7 +253,7 @@ def test_l2q_hand_case_and_sign_invariance():
 
 
 def test_l2p_hand_case():
-    from posebert_jax.metrics import l2p
+    from posebert_jax.evaluation.metrics import l2p
     gt = np.zeros((3, 2, 3))
     pred = gt.copy()
     pred[1, 0, 0] = 2.0
@@ -267,7 +267,7 @@ def test_l2p_hand_case():
 
 
 def test_npss_identical_is_zero_and_matches_a_loop_reference():
-    from posebert_jax.metrics import npss
+    from posebert_jax.evaluation.metrics import npss
     rng = np.random.default_rng(0)
     gt = rng.normal(size=(3, 16, 5))
     assert npss(gt, gt) == pytest.approx(0.0, abs=1e-12)

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from posebert_jax.asf import load_asf_amc
-from posebert_jax.bvh import load_bvh
-from posebert_jax.motion import MocapFormatError, MocapWarning, Motion, guess_units, units_to_metres
+from posebert_jax.formats.asf import load_asf_amc
+from posebert_jax.formats.bvh import load_bvh
+from posebert_jax.formats.motion import MocapFormatError, MocapWarning, Motion, guess_units, units_to_metres
 
 
 # ------------------------------------------------------------------ independent references

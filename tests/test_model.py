@@ -1,4 +1,4 @@
-"""Tests for posebert_jax/model.py against independent references (NumPy forward, hand counts)."""
+"""Tests for posebert_jax/models/posebert.py against independent references (NumPy forward, hand counts)."""
 import dataclasses
 import math
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from posebert_jax.configs import model_preset as preset
-from posebert_jax.configs import names as preset_names
-from posebert_jax.model import (PoseBERT, PoseBERTConfig, camera_inverse, fill_linear_visible,
+from posebert_jax.config.presets import model_preset as preset
+from posebert_jax.config.presets import names as preset_names
+from posebert_jax.models.posebert import (PoseBERT, PoseBERTConfig, camera_inverse, fill_linear_visible,
                                 temporal_filter, window_roughness,
                                 camera_project, count_params, fill_nearest_visible,
                                 sine_positional_encoding)
@@ -495,7 +495,7 @@ def test_camera_inverse_hand_case_and_round_trip():
                           focal=1000.0, image_size=(640, 480))
     np.testing.assert_allclose(np.asarray(back), xyz, rtol=1e-5)
     # The same convention as the training targets (non-square image: max(W, H) / 2).
-    from posebert_jax.representations import translation_from_target, translation_target
+    from posebert_jax.data.representations import translation_from_target, translation_target
     np.testing.assert_allclose(np.asarray(camera_project(xyz, image_size=(1024, 768))),
                                translation_target(xyz, image_size=(1024, 768)), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(camera_inverse(p, image_size=(1024, 768))),

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from motion_fixtures import write_tiny_store
 
-from posebert_jax import multirun
-from posebert_jax.config import apply_overrides, load_config
-from posebert_jax.train import load_trained, read_metrics, train_and_evaluate
+from posebert_jax.training import multirun
+from posebert_jax.config.loading import apply_overrides, load_config
+from posebert_jax.training.train import load_trained, read_metrics, train_and_evaluate
 
 
 @pytest.fixture(scope="module")
@@ -53,9 +53,9 @@ def test_chained_and_one_vmap_programs_take_the_lone_steps(store_path):
     match each member's lone jitted train step, fed the same batches, for 3 steps."""
     import dataclasses
 
-    from posebert_jax import data as data_lib
-    from posebert_jax.store import MotionStore
-    from posebert_jax.train import Trainer, _to_device, resolve_model_config
+    from posebert_jax.data import pipeline as data_lib
+    from posebert_jax.data.store import MotionStore
+    from posebert_jax.training.train import Trainer, _to_device, resolve_model_config
     store = MotionStore.open(store_path)
     cfgs = [_cfg(store_path, m) for m in MEMBERS]
     mc = resolve_model_config(cfgs[0], store)

@@ -1,14 +1,14 @@
-"""NumPy rotation helpers (posebert_jax.np_rotations) against SciPy, QR, per-frame loops and their
-JAX twins (posebert_jax.rotations, posebert_jax.kinematics)."""
+"""NumPy rotation helpers (posebert_jax.maths.np_rotations) against SciPy, QR, per-frame loops and their
+JAX twins (posebert_jax.maths.rotations, posebert_jax.maths.kinematics)."""
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as Rot
 from scipy.spatial.transform import Slerp
 
-from posebert_jax import kinematics
-from posebert_jax import np_rotations as npr
-from posebert_jax import rotations as jrot
+from posebert_jax.maths import kinematics
+from posebert_jax.maths import np_rotations as npr
+from posebert_jax.maths import rotations as jrot
 from motion_fixtures import qr_orthonormalise, ref_fk
 
 

@@ -1,4 +1,4 @@
-"""Data parallelism (posebert_jax.parallel): 4 CPU devices match 1, checkpoints move between device
+"""Data parallelism (posebert_jax.training.parallel): 4 CPU devices match 1, checkpoints move between device
 counts, batch/device mismatches are clear errors, and processes read disjoint shares of the data.
 
 The 4-device runs happen in a subprocess: `--xla_force_host_platform_device_count` must be set
@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 from motion_fixtures import TINY_SKELETON, smooth_motion, write_tiny_store
 
-from posebert_jax import data as data_lib
-from posebert_jax import parallel
-from posebert_jax.config import ConfigError, apply_overrides, load_config
-from posebert_jax.store import MotionStore, write_store
-from posebert_jax.train import Trainer, train_and_evaluate
+from posebert_jax.data import pipeline as data_lib
+from posebert_jax.training import parallel
+from posebert_jax.config.loading import ConfigError, apply_overrides, load_config
+from posebert_jax.data.store import MotionStore, write_store
+from posebert_jax.training.train import Trainer, train_and_evaluate
 
 STEPS = 6  # train steps of the compared runs; the 4-device run also checkpoints at STEPS // 2
 COMMON = ["train.batch_size=8", "train.eval_every=0", f"train.steps={STEPS}",
@@ -135,11 +135,11 @@ CHILD = textwrap.dedent("""
     jax.config.update("jax_disable_most_optimizations", True)
     if port:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
-        from posebert_jax.parallel import initialize_distributed
+        from posebert_jax.training.parallel import initialize_distributed
         assert initialize_distributed(f"localhost:{port}", 2, int(rank))
     import numpy as np
-    from posebert_jax.config import ConfigError, apply_overrides, load_config
-    from posebert_jax.train import train_and_evaluate
+    from posebert_jax.config.loading import ConfigError, apply_overrides, load_config
+    from posebert_jax.training.train import train_and_evaluate
     assert jax.device_count() == 4, jax.devices()
     cfg = apply_overrides(load_config("tiny"), [f"data.store={store!r}", *json.loads(overrides)])
     res = train_and_evaluate(cfg, os.path.join(out, name), progress=False)

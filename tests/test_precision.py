@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from posebert_jax import train
-from posebert_jax.configs import model_preset
-from posebert_jax.model import PoseBERT
+from posebert_jax.training import train
+from posebert_jax.config.presets import model_preset
+from posebert_jax.models.posebert import PoseBERT
 
 
 def test_auto_never_picks_bf16_without_hardware_or_a_faster_probe(monkeypatch):
@@ -25,7 +25,7 @@ def test_auto_never_picks_bf16_without_hardware_or_a_faster_probe(monkeypatch):
 
 
 def test_trainer_computes_in_the_resolved_dtype_with_f32_master_weights():
-    from posebert_jax.config import apply_overrides, load_config
+    from posebert_jax.config.loading import apply_overrides, load_config
     cfg = apply_overrides(load_config("tiny"), ["train.precision=bf16"])
     tr = train.Trainer(cfg, cfg.model)
     assert tr.model_cfg.dtype == "bfloat16"

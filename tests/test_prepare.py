@@ -1,4 +1,4 @@
-"""Tests for posebert_jax.sources (the prepare step): resampling, splits, BVH/AMASS preparation,
+"""Tests for posebert_jax.data.sources (the prepare step): resampling, splits, BVH/AMASS preparation,
 sdist fetching, the `posebert-jax prepare` CLI, and what a prepare may replace or delete."""
 import io
 import logging
@@ -13,14 +13,14 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from posebert_jax import cli
-from posebert_jax.sources import fetch
-from posebert_jax.sources.amass import parse_splits, prepare_amass, smpl_skeleton
-from posebert_jax.sources.amass_fixture import write_amass_fixture
-from posebert_jax.sources.lafan import prepare_lafan
-from posebert_jax.sources.mocap_files import prepare_bvh
-from posebert_jax.sources.resample import resample
-from posebert_jax.sources.splits import lafan_split_plan, temporal_split
-from posebert_jax.store import MotionStore
+from posebert_jax.data.sources import fetch
+from posebert_jax.data.sources.amass import parse_splits, prepare_amass, smpl_skeleton
+from posebert_jax.data.sources.amass_fixture import write_amass_fixture
+from posebert_jax.data.sources.lafan import prepare_lafan
+from posebert_jax.data.sources.mocap_files import prepare_bvh
+from posebert_jax.data.sources.resample import resample
+from posebert_jax.data.sources.splits import lafan_split_plan, temporal_split
+from posebert_jax.data.store import MotionStore
 
 # ----------------------------------------------------------------------------------- helpers
 
@@ -301,7 +301,7 @@ def test_prepare_amass_split_override(tmp_path):
 def test_smpl_skeleton_default_is_plausible():
     sk = smpl_skeleton()
     assert sk.num_joints == 24 and sk.parents[0] == -1
-    from posebert_jax.np_rotations import rest_positions
+    from posebert_jax.maths.np_rotations import rest_positions
     rest = rest_positions(sk.offsets, sk.parents)
     height = rest[15, 1] - min(rest[10, 1], rest[11, 1])
     assert 1.3 < height < 1.8
@@ -400,8 +400,8 @@ def test_real_lafan_splits(tmp_path):
 
 
 def test_smpl_skeleton_from_body_model_file(tmp_path):
-    from posebert_jax.synthetic_models import write_synthetic_smpl
-    from posebert_jax.skeleton import SMPL_PARENTS
+    from posebert_jax.data.synthetic_models import write_synthetic_smpl
+    from posebert_jax.maths.skeleton import SMPL_PARENTS
     path = write_synthetic_smpl(tmp_path / "smpl.npz")
     with np.load(path) as z:
         joints = z["J_regressor"].astype(np.float64) @ z["v_template"].astype(np.float64)

@@ -19,14 +19,14 @@ import numpy as np
 import pytest
 
 from posebert_jax import cli
-from posebert_jax.bvh import load_bvh
-from posebert_jax.motion import MocapFormatError
-from posebert_jax.skeleton import Skeleton
-from posebert_jax.sources import common
-from posebert_jax.sources.amass import prepare_amass
-from posebert_jax.sources.amass_fixture import write_amass_fixture
-from posebert_jax.sources.mocap_files import prepare_bvh
-from posebert_jax.store import (STORE_MARKER, MotionStore, StoreError, check_target,
+from posebert_jax.formats.bvh import load_bvh
+from posebert_jax.formats.motion import MocapFormatError
+from posebert_jax.maths.skeleton import Skeleton
+from posebert_jax.data.sources import common
+from posebert_jax.data.sources.amass import prepare_amass
+from posebert_jax.data.sources.amass_fixture import write_amass_fixture
+from posebert_jax.data.sources.mocap_files import prepare_bvh
+from posebert_jax.data.store import (STORE_MARKER, MotionStore, StoreError, check_target,
                                 recover_interrupted_write, store_kind, write_store)
 
 
@@ -157,8 +157,8 @@ def test_stores_written_before_the_marker_are_recognised(tmp_path, clip):
 _KILL_AT_SECOND_RENAME = """
 import os, sys
 import numpy as np
-from posebert_jax import store as S
-from posebert_jax.skeleton import Skeleton
+from posebert_jax.data import store as S
+from posebert_jax.maths.skeleton import Skeleton
 sk = Skeleton(("a", "b"), (-1, 0), np.array([[0, 0, 0], [0, 1, 0.]]))
 def seq(name, n):
     return dict(name=name, split="train", rotmats=np.broadcast_to(np.eye(3), (n, 2, 3, 3)),
@@ -299,7 +299,7 @@ def test_duplicate_joint_names_are_rejected(tmp_path):
 
 
 def test_training_on_a_store_shorter_than_the_window_warns(tmp_path, caplog):
-    from posebert_jax.data import make_train_dataset
+    from posebert_jax.data.pipeline import make_train_dataset
     sk = Skeleton(("a", "b"), (-1, 0), np.array([[0, 0, 0], [0, 1, 0.]]))
     seqs = [dict(name=f"s{n}", split="train", rotmats=np.broadcast_to(np.eye(3), (n, 2, 3, 3)),
                  root_translation=np.zeros((n, 3))) for n in (6, 10)]
@@ -317,7 +317,7 @@ def test_training_on_a_store_shorter_than_the_window_warns(tmp_path, caplog):
 def test_fetch_cleans_dead_extractions_and_never_deletes_a_foreign_folder(tmp_path, monkeypatch):
     import io
     import tarfile
-    from posebert_jax.sources import fetch
+    from posebert_jax.data.sources import fetch
     sdists = tmp_path / "sdists"
     sdists.mkdir()
     with tarfile.open(sdists / "pkg-1.0.tar.gz", "w:gz") as t:

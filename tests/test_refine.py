@@ -6,8 +6,8 @@ import pytest
 from motion_fixtures import TINY_SKELETON, smooth_motion, write_tiny_store
 from scipy.spatial.transform import Rotation
 
-from posebert_jax.baselines import fill_slerp
-from posebert_jax.refine import (RefineModel, RefineOptions, detect_outliers,
+from posebert_jax.evaluation.baselines import fill_slerp
+from posebert_jax.inference.refine import (RefineModel, RefineOptions, detect_outliers,
                                  estimate_noise_level, gap_structure, refine_rotmats)
 
 J = TINY_SKELETON.num_joints
@@ -58,8 +58,8 @@ class _Identity:
     own steps are what is tested."""
     def __call__(self, inputs, mask):
         import jax.numpy as jnp
-        from posebert_jax.model import fill_nearest_visible, identity_sixd
-        from posebert_jax.rotations import sixd_to_rotmat
+        from posebert_jax.models.posebert import fill_nearest_visible, identity_sixd
+        from posebert_jax.maths.rotations import sixd_to_rotmat
         B, T, D = inputs.shape
         x = fill_nearest_visible(jnp.asarray(inputs), jnp.asarray(mask) > 0.5, identity_sixd(D // 6))
         return {"sixd": x, "rotmats": sixd_to_rotmat(x.reshape(B, T, D // 6, 6))}
@@ -88,8 +88,8 @@ def test_long_gaps_come_out_as_the_interpolation_deep_inside():
 # ------------------------------------------------------------------------------------- files
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    from posebert_jax.config import apply_overrides, load_config
-    from posebert_jax.train import train_and_evaluate
+    from posebert_jax.config.loading import apply_overrides, load_config
+    from posebert_jax.training.train import train_and_evaluate
     store = write_tiny_store(tmp_path_factory.mktemp("store") / "tiny")
     cfg = apply_overrides(load_config("tiny"), [f"data.store={store!r}", "train.steps=2",
                                                 "train.eval_every=0"])
@@ -211,8 +211,8 @@ def _bvh_text(R, root, orders=("ZXY", "ZYX", "XYZ", "YZX")):
 
 
 def test_bvh_writer_round_trip(tmp_path):
-    from posebert_jax.bvh_writer import write_bvh_like
-    from posebert_jax.bvh import load_bvh
+    from posebert_jax.formats.bvh_writer import write_bvh_like
+    from posebert_jax.formats.bvh import load_bvh
     R, root = _motion(30, speed=0.2)
     src = tmp_path / "a.bvh"
     src.write_text(_bvh_text(R, root))
@@ -232,7 +232,7 @@ def test_bvh_writer_round_trip(tmp_path):
 def test_refine_bvh_in_bvh_out(run_dir, tmp_path):
     """BVH has no missing-frame notation (the reader rejects NaN rows): every frame is observed;
     the hierarchy and the root path come out unchanged, the rotations refined."""
-    from posebert_jax.bvh import load_bvh
+    from posebert_jax.formats.bvh import load_bvh
     R, root = _motion(40)
     src = tmp_path / "in.bvh"
     src.write_text(_bvh_text(_noisy(R, 0.05, np.random.default_rng(0)), root))
@@ -248,7 +248,7 @@ def test_refine_bvh_in_bvh_out(run_dir, tmp_path):
 
 
 def test_noise_fallback_keeps_clean_input_and_smooths_noisy_output():
-    from posebert_jax import baselines
+    from posebert_jax.evaluation import baselines
     R, _ = _motion(100, speed=0.02)
     vis = np.ones(100, bool)
     vis[40:43] = False
@@ -265,7 +265,7 @@ def test_noise_fallback_keeps_clean_input_and_smooths_noisy_output():
 
 
 def test_exported_weights_refine_like_the_run(run_dir, tmp_path):
-    export = pytest.importorskip("posebert_jax.export", reason="needs the export module")
+    export = pytest.importorskip("posebert_jax.inference.export", reason="needs the export module")
     weights = tmp_path / "w.npz"
     export.export_run(run_dir, weights)
     R, _ = _motion(30)
@@ -287,11 +287,11 @@ def test_keypoint_models_refine_joints3d(tmp_path, representation):
     and bone scale) out; missing frames filled. Untrained model: the contract, not accuracy."""
     import functools
 
-    from posebert_jax.config import apply_overrides, load_config
-    from posebert_jax.np_rotations import forward_kinematics
-    from posebert_jax.skeleton import Skeleton
-    from posebert_jax.store import MotionStore, write_store
-    from posebert_jax.train import Trainer, resolve_model_config
+    from posebert_jax.config.loading import apply_overrides, load_config
+    from posebert_jax.maths.np_rotations import forward_kinematics
+    from posebert_jax.maths.skeleton import Skeleton
+    from posebert_jax.data.store import MotionStore, write_store
+    from posebert_jax.training.train import Trainer, resolve_model_config
     arms = Skeleton(("Hips", "Spine", "LeftArm", "RightArm"), (-1, 0, 1, 1),
                     np.array([[0, 1.0, 0], [0, 0.4, 0], [0.2, 0.1, 0], [-0.2, 0.1, 0]]))
     R, root = _motion(60)
@@ -311,7 +311,7 @@ def test_keypoint_models_refine_joints3d(tmp_path, representation):
     P[20:25] = np.nan
     inp = tmp_path / "kp.npz"
     np.savez(inp, joints3d=P)
-    from posebert_jax.refine import refine_file
+    from posebert_jax.inference.refine import refine_file
     info = refine_file(None, inp, tmp_path / "out.npz", model=model)
     assert info["observed"] == 55
     with np.load(tmp_path / "out.npz") as z:

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as Rot
 
-from posebert_jax import np_rotations as npr
-from posebert_jax import representations as rep
-from posebert_jax.skeleton import MANO_KEYPOINT_NAMES, SMPL_JOINT_NAMES
+from posebert_jax.maths import np_rotations as npr
+from posebert_jax.data import representations as rep
+from posebert_jax.maths.skeleton import MANO_KEYPOINT_NAMES, SMPL_JOINT_NAMES
 
 
 def rand_rot(n, seed=0):

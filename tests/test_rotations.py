@@ -1,4 +1,4 @@
-"""posebert_jax.rotations against SciPy's Rotation (an independent implementation)."""
+"""posebert_jax.maths.rotations against SciPy's Rotation (an independent implementation)."""
 import types
 
 import jax
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from posebert_jax import rotations
+from posebert_jax.maths import rotations
 
 ATOL32 = 2e-5
 

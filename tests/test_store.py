@@ -1,13 +1,13 @@
-"""Tests for posebert_jax.store: round trip, memory mapping, atomic rewrite, corruption errors."""
+"""Tests for posebert_jax.data.store: round trip, memory mapping, atomic rewrite, corruption errors."""
 import json
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from posebert_jax import store as store_mod
-from posebert_jax.skeleton import Skeleton
-from posebert_jax.store import MotionStore, StoreError, write_store
+from posebert_jax.data import store as store_mod
+from posebert_jax.maths.skeleton import Skeleton
+from posebert_jax.data.store import MotionStore, StoreError, write_store
 
 # a 4-joint chain with a branch: 0 root, 1 <- 0, 2 <- 1, 3 <- 0
 SKEL = Skeleton(("root", "a", "b", "c"), (-1, 0, 1, 0),

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from posebert_jax.model import PoseBERTConfig, build_model
-from posebert_jax.streaming import StreamingRefiner
+from posebert_jax.models.posebert import PoseBERTConfig, build_model
+from posebert_jax.inference.streaming import StreamingRefiner
 
 J, T = 3, 8
 
@@ -93,9 +93,9 @@ def test_stream_compiles_once_and_rejects_bad_frames():
 def test_from_trainer_matches_trainer_predict(tmp_path):
     from motion_fixtures import write_tiny_store
 
-    from posebert_jax.config import apply_overrides, load_config
-    from posebert_jax.store import MotionStore
-    from posebert_jax.train import Trainer, resolve_model_config
+    from posebert_jax.config.loading import apply_overrides, load_config
+    from posebert_jax.data.store import MotionStore
+    from posebert_jax.training.train import Trainer, resolve_model_config
     store_path = write_tiny_store(tmp_path / "tiny")
     cfg = apply_overrides(load_config("tiny"), [f"data.store={store_path!r}", "data.window=6"])
     trainer = Trainer(cfg, resolve_model_config(cfg, MotionStore.open(store_path)))

@@ -15,8 +15,8 @@ import pytest
 from flax import nnx
 from motion_fixtures import write_tiny_store
 
-from posebert_jax import sweep
-from posebert_jax.config import apply_overrides, load_config, to_dict
+from posebert_jax.sweeps import sweep
+from posebert_jax.config.loading import apply_overrides, load_config, to_dict
 
 EXPERIMENTS = sorted((Path(__file__).parent.parent / "experiments").glob("*.py"))
 
@@ -131,7 +131,7 @@ FAST_ENV = {"JAX_PLATFORMS": "cpu", "JAX_DISABLE_MOST_OPTIMIZATIONS": "1"}
 
 
 def test_run_skip_resume_and_a_failing_point(store_path, tmp_path):
-    from posebert_jax.train import train_and_evaluate
+    from posebert_jax.training.train import train_and_evaluate
     good, other, failing = {"model.depth": 1}, {"optim.lr": 0.002}, {"data.train_split": "nosuch"}
     study = sweep.load_study(_write_study(tmp_path / "s.py", store_path, [good, other, failing]))
     out = tmp_path / "out"
@@ -231,9 +231,9 @@ def test_dilated_predict_runs_each_phase_as_its_own_sequence():
 
 
 def test_frame_step_feeds_every_kth_frame(store_path):
-    from posebert_jax import data as data_lib
-    from posebert_jax.np_rotations import sixd_to_rotmat
-    from posebert_jax.store import MotionStore
+    from posebert_jax.data import pipeline as data_lib
+    from posebert_jax.maths.np_rotations import sixd_to_rotmat
+    from posebert_jax.data.store import MotionStore
     store = MotionStore.open(store_path)
     cfg = apply_overrides(load_config("tiny"), ["data.frame_step=3", "mask.mask=False",
                                                 "mask.noise=False", "mask.random_pose=False"])
@@ -251,7 +251,7 @@ def test_frame_step_feeds_every_kth_frame(store_path):
 
 
 def test_no_positional_encoding_makes_the_model_order_blind():
-    from posebert_jax.model import PoseBERT
+    from posebert_jax.models.posebert import PoseBERT
     base = load_config("tiny").model
     cfg = base.__class__(**{**base.__dict__, "pos_encoding": "none", "dropout": 0.0})
     model = PoseBERT(cfg, rngs=nnx.Rngs(0))
@@ -339,9 +339,9 @@ def test_a_point_finished_under_another_recipe_is_reported_stale_not_skipped(sto
     differing key and left untouched; with the same config it is "skipped"."""
     import dataclasses
 
-    from posebert_jax.config import save_config
-    from posebert_jax.store import MotionStore
-    from posebert_jax.train import resolve_model_config
+    from posebert_jax.config.loading import save_config
+    from posebert_jax.data.store import MotionStore
+    from posebert_jax.training.train import resolve_model_config
     point = {"model.depth": 1}
     study = sweep.load_study(_write_study(tmp_path / "s.py", store_path, [point]))
     out = tmp_path / "out"

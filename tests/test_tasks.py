@@ -8,10 +8,10 @@ import pytest
 from motion_fixtures import TINY_SKELETON, smooth_motion, write_tiny_store
 from scipy.spatial.transform import Rotation
 
-from posebert_jax import tasks
-from posebert_jax.evaluate import (SequenceModel, TaskSpec, evaluate_sequences, make_task_input,
+from posebert_jax.evaluation import tasks
+from posebert_jax.evaluation.evaluate import (SequenceModel, TaskSpec, evaluate_sequences, make_task_input,
                                    random_drop_mask)
-from posebert_jax.np_rotations import rotmat_to_sixd, sixd_to_rotmat
+from posebert_jax.maths.np_rotations import rotmat_to_sixd, sixd_to_rotmat
 
 J = TINY_SKELETON.num_joints
 
@@ -79,12 +79,12 @@ def test_identity_model_equals_input_for_every_method_schema(motion):
 def test_keypoint_models_run_on_the_same_path(tmp_path, representation, motion):
     """A keypoint-input model (untrained) gets inputs from its own encoder; the camera variant
     places each sequence in front of the camera first and is scored in that frame."""
-    from posebert_jax.config import apply_overrides, load_config
-    from posebert_jax.evaluate import sequence_model
-    from posebert_jax.store import MotionStore
-    from posebert_jax.train import Trainer, resolve_model_config
-    from posebert_jax.skeleton import Skeleton
-    from posebert_jax.store import write_store
+    from posebert_jax.config.loading import apply_overrides, load_config
+    from posebert_jax.evaluation.evaluate import sequence_model
+    from posebert_jax.data.store import MotionStore
+    from posebert_jax.training.train import Trainer, resolve_model_config
+    from posebert_jax.maths.skeleton import Skeleton
+    from posebert_jax.data.store import write_store
     arms = Skeleton(("Hips", "Spine", "LeftArm", "RightArm"), (-1, 0, 1, 1),
                     np.array([[0, 1.0, 0], [0, 0.4, 0], [0.2, 0.1, 0], [-0.2, 0.1, 0]]))
     seqs, roots = motion
@@ -222,8 +222,8 @@ def test_lafan_position_stats_shapes():
 
 
 def test_mpvpe_on_a_synthetic_smpl_model(tmp_path):
-    from posebert_jax.body_model import body_model_skeleton, load_body_model
-    from posebert_jax.synthetic_models import write_synthetic_smpl
+    from posebert_jax.models.body_model import body_model_skeleton, load_body_model
+    from posebert_jax.data.synthetic_models import write_synthetic_smpl
     path = write_synthetic_smpl(tmp_path / "smpl.pkl")
     sk = body_model_skeleton(load_body_model(path))
     rng = np.random.default_rng(0)
@@ -240,8 +240,8 @@ def test_mpvpe_on_a_synthetic_smpl_model(tmp_path):
 
 
 def test_run_tasks_and_write_report(tmp_path):
-    from posebert_jax.reports import write_report
-    from posebert_jax.store import MotionStore
+    from posebert_jax.evaluation.reports import write_report
+    from posebert_jax.data.store import MotionStore
     store = MotionStore.open(write_tiny_store(tmp_path / "s", lengths=(300, 120, 200, 60)))
     res = tasks.run_tasks(SequenceModel(identity_predict, 48), store, rates=(0.0, 0.5),
                           log=lambda s: None)
@@ -282,7 +282,7 @@ def test_cli_evaluate_writes_a_report_and_refuses_to_overwrite(tmp_path, capsys)
 
 
 def test_quick_tasks_fit_the_window_for_the_demo(tmp_path):
-    from posebert_jax.store import MotionStore
+    from posebert_jax.data.store import MotionStore
     store = MotionStore.open(write_tiny_store(tmp_path / "s", lengths=(300, 120, 200, 60)))
     res = tasks.quick_tasks(SequenceModel(identity_predict, 16), store)
     assert len(res["drop_curve"]) == 10 and "_plot" not in res
@@ -309,8 +309,8 @@ def test_mpjpe_only_summary_equals_the_full_one(motion):
 def test_a_compared_model_becomes_a_column_of_every_table_and_plot(tmp_path):
     """merge_compared: a second model's numbers sit beside PoseBERT's in every task, equal to
     what it scores alone (same draws); other draws or rows are an error; the report shows it."""
-    from posebert_jax.reports import markdown, write_report
-    from posebert_jax.store import MotionStore
+    from posebert_jax.evaluation.reports import markdown, write_report
+    from posebert_jax.data.store import MotionStore
     store = MotionStore.open(write_tiny_store(tmp_path / "s", lengths=(300, 120, 200, 60)))
 
     def half_way(inputs, mask):  # a different 'model': the input pulled half-way to the identity

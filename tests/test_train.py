@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from motion_fixtures import write_tiny_store
 
-from posebert_jax.checkpoint import CheckpointError
-from posebert_jax.config import apply_overrides, load_config
-from posebert_jax.store import MotionStore
-from posebert_jax.train import Trainer, pose_loss, resolve_model_config, train_and_evaluate
+from posebert_jax.training.checkpoint import CheckpointError
+from posebert_jax.config.loading import apply_overrides, load_config
+from posebert_jax.data.store import MotionStore
+from posebert_jax.training.train import Trainer, pose_loss, resolve_model_config, train_and_evaluate
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +58,7 @@ def test_train_steps_reduce_loss_on_a_fixed_batch(store_path):
     cfg = tiny_cfg(store_path, "model.dropout=0.0")
     store = MotionStore.open(store_path)
     trainer = Trainer(cfg, resolve_model_config(cfg, store))
-    from posebert_jax import data as data_lib
+    from posebert_jax.data import pipeline as data_lib
     ds = data_lib.make_train_dataset(store, "train", window=8, batch_size=8, seed=0,
                                      data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=cfg.augment)
     batch = {k: jnp.asarray(v) for k, v in next(iter(ds)).items()}
@@ -106,7 +106,7 @@ def test_best_checkpoint_and_outputs(store_path, tmp_path):
     assert saved["model"]["num_joints"] == 4 and saved["train"]["steps"] == 12
     assert sorted(p.name for p in (tmp_path / "run" / "best").iterdir()) == [str(best["step"])]
     # "params" are best/'s: they score the best validation loss again; "last_params" the last's.
-    from posebert_jax.train import make_val_batches
+    from posebert_jax.training.train import make_val_batches
     vb = make_val_batches(res["config"], MotionStore.open(store_path))
     assert res["trainer"].evaluate(res["params"], vb)["loss"] == pytest.approx(best["loss"], rel=1e-6)
     assert res["trainer"].evaluate(res["last_params"], vb)["loss"] == pytest.approx(val[-1]["loss"], rel=1e-6)
@@ -155,8 +155,8 @@ def test_incompatible_checkpoint_is_refused(store_path, tmp_path):
 def test_position_loss_matches_numpy_forward_kinematics():
     from motion_fixtures import TINY_SKELETON, smooth_motion
 
-    from posebert_jax.np_rotations import forward_kinematics as np_fk
-    from posebert_jax.kinematics import positions_root_at_origin
+    from posebert_jax.maths.np_rotations import forward_kinematics as np_fk
+    from posebert_jax.maths.kinematics import positions_root_at_origin
     rng = np.random.default_rng(4)
     pred, _ = smooth_motion(rng, 6, 4)
     gt, _ = smooth_motion(rng, 6, 4)

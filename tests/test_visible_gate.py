@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from posebert_jax.configs import model_preset
-from posebert_jax.model import PoseBERT, PoseBERTConfig, build_model, channel_roughness, gate_visible
-from posebert_jax.np_rotations import rotmat_to_sixd, rotvec_to_rotmat
+from posebert_jax.config.presets import model_preset
+from posebert_jax.models.posebert import PoseBERT, PoseBERTConfig, build_model, channel_roughness, gate_visible
+from posebert_jax.maths.np_rotations import rotmat_to_sixd, rotvec_to_rotmat
 
 B, T, J = 3, 12, 4
 
@@ -202,8 +202,8 @@ def _mid_gate_model_and_inputs(seed=7):
 
 
 def test_numpy_forward_follows_the_gate():
-    from posebert_jax import export as ex
-    from posebert_jax import numpy_forward as npf
+    from posebert_jax.inference import export as ex
+    from posebert_jax.inference import numpy_forward as npf
     import json
     model, x, m = _mid_gate_model_and_inputs()
     arrays, config = ex.make_export(model, window=T, representation="rotations")
@@ -226,8 +226,8 @@ def test_torch_twin_follows_the_gate():
 def test_onnx_graph_follows_the_gate(tmp_path):
     pytest.importorskip("jax2onnx", reason="jax2onnx is the optional `onnx` extra")
     pytest.importorskip("onnxruntime", reason="onnxruntime is the optional `onnx` extra")
-    from posebert_jax import onnx_export as ox
-    from posebert_jax import export as ex
+    from posebert_jax.inference import onnx_export as ox
+    from posebert_jax.inference import export as ex
     model, x, m = _mid_gate_model_and_inputs(seed=9)
     sess = ox.onnx_session(ox.export_onnx(model, tmp_path / "m.onnx"))
     got = ox.run_onnx(sess, x, m.astype(np.float32))["rotmats"]

@@ -12,10 +12,10 @@ import time
 import pytest
 from train_fixtures import rows, shared_trainer, store_path, tiny_cfg, trainer_cache  # noqa: F401
 
-import posebert_jax.checkpoint as ckpt_mod
-import posebert_jax.workdir as workdir_mod
-from posebert_jax.train import train_and_evaluate
-from posebert_jax.workdir import (MetricsLog, WorkdirBusy, WorkdirLock, read_json, read_metrics,
+import posebert_jax.training.checkpoint as ckpt_mod
+import posebert_jax.training.workdir as workdir_mod
+from posebert_jax.training.train import train_and_evaluate
+from posebert_jax.training.workdir import (MetricsLog, WorkdirBusy, WorkdirLock, read_json, read_metrics,
                                   truncate_metrics)
 
 
@@ -33,7 +33,7 @@ def test_a_second_run_on_a_locked_work_dir_is_refused_naming_the_holder(store_pa
 
 
 def test_lock_held_by_another_process_then_taken_over_after_its_kill(tmp_path):
-    code = ("import sys, time; from posebert_jax.workdir import WorkdirLock; "
+    code = ("import sys, time; from posebert_jax.training.workdir import WorkdirLock; "
             "WorkdirLock(sys.argv[1]).acquire(); print('locked', flush=True); time.sleep(600)")
     proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE,
                             text=True)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from motion_fixtures import write_tiny_store
 
-import posebert_jax.train as train_mod
-from posebert_jax.config import apply_overrides, load_config, to_dict
+import posebert_jax.training.train as train_mod
+from posebert_jax.config.loading import apply_overrides, load_config, to_dict
 
 
 def tiny_cfg(store_path, *extra):

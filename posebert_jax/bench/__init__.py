@@ -1,0 +1,1 @@
+"""Speed measurements: the train step against a PyTorch twin."""

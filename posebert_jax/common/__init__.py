@@ -1,0 +1,1 @@
+"""Shared leaves: file writing, cache paths (no JAX)."""

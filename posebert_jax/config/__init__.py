@@ -1,0 +1,1 @@
+"""Every configuration section, its validation, presets and overrides (no JAX)."""

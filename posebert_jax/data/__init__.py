@@ -1,0 +1,1 @@
+"""The store, `prepare` sources, model inputs, perturbations, the grain pipeline (no JAX)."""

@@ -1,0 +1,526 @@
+"""The training pipeline: (sequence, start) windows of a MotionStore -> augmented, perturbed,
+batched model inputs, as a grain dataset. NumPy only (grain workers are separate processes).
+
+    ds = make_train_dataset("~/.cache/posebert-jax/data/lafan", "train", window=16,
+                            batch_size=32, seed=0)
+    it = iter(ds)
+    batch = next(it)              # dict of np.float32 arrays, keys below
+    state = it.get_state()        # JSON-serialisable; it.set_state(state) resumes exactly
+
+Pipeline (grain, all transforms picklable top-level classes)::
+
+    MapDataset.source(WindowSource)   one element per (sequence, start) window, start stride
+      .seed(seed).shuffle().repeat()  reshuffled every epoch (seed folded with the epoch), infinite
+      .random_map(WindowTransform)    per window: draw its augmentations (time-warp speed,
+                                      reversal, mirror, yaw, [camera placement]) and
+                                      perturbations (rotation noise, joint perturbation, frame
+                                      mask) and gather its source frames
+      .batch(batch_size, drop_remainder=True)
+      .random_map(BatchTransform)     per batch, vectorised: apply them (slerp, mirror, yaw,
+                                      [camera] -> clean targets; R @ exp(eps) -> noisy), replace
+                                      frames by another sequence's poses, encode the
+                                      representation (6D / keypoints via FK / 2D), keypoint
+                                      noise, zero the masked frames
+      .to_iter_dataset(ReadOptions)   background threads prefetch batches
+      [.mp_prefetch(num_workers)]     worker processes, each computing whole batches
+
+Every random draw comes from grain's per-element generators (seeded from `seed` and the element's
+index), so a pipeline is deterministic for a seed, identical for any number of workers, and the
+iterator state is just a position in the stream.
+
+Batch keys (all np.float32), exactly:
+  inputs (B, T, Din)          perturbed model inputs, zeros on masked / padded frames
+  mask (B, T)                 1 = frame visible to the model, 0 = masked or padding
+  valid (B, T)                1 = real frame, 0 = padding of a sequence shorter than T
+  target_rotmats (B, T, J, 3, 3)  clean (augmented) local rotations
+  target_root (B, T, 3)       clean root translation, metres (camera frame in camera mode)
+  target_transl (B, T, 3)     (x2d, y2d, log(1/z)) of the root joint -- camera variant only
+
+Short sequences (fewer than T frames) give one window padded at the end by repeating the last
+frame (so targets stay valid rotations), with valid = mask = 0 there (`DataConfig.pad_short`;
+False skips them).
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+from pathlib import Path
+from typing import Any, Callable, Literal, Sequence
+
+import numpy as np
+
+from posebert_jax.data import augment as aug_lib
+from posebert_jax.data import masking as mask_lib
+from posebert_jax.maths import np_rotations as npr
+from posebert_jax.data import representations as rep
+from posebert_jax.data.augment import AugmentConfig, MirrorSpec
+from posebert_jax.data.masking import MaskConfig
+
+__all__ = ["DataConfig", "WindowSource", "WindowTransform", "BatchTransform", "InputEncoder",
+           "make_train_dataset", "input_dim", "no_augmentation",
+           "window_starts", "mean_pose_from_store", "BATCH_KEYS", "REPRESENTATIONS"]
+
+log = logging.getLogger(__name__)
+
+REPRESENTATIONS = ("rotations", "keypoints3d", "keypoints3d+2d")
+BATCH_KEYS = ("inputs", "mask", "valid", "target_rotmats", "target_root")  # + target_transl
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where the windows come from and what the model sees.
+
+    store: path of a prepared store folder. train_split: a split name or a tuple of names.
+    clips / exclude_clips: fnmatch patterns on a sequence's source clip (``SequenceInfo.clip``) or
+    its name; ``exclude_clips=("test2.bvh",)`` trains without any of test2.bvh, ``clips`` keeps
+    only matching sequences (None = all).
+    camera: the camera-centric variant (windows placed in front of a camera, ``target_transl`` in
+    the batch); None = on exactly for representation "keypoints3d+2d".
+    """
+    store: str = ""
+    train_split: str | tuple[str, ...] = "train"
+    window: int = 16
+    representation: Literal["rotations", "keypoints3d", "keypoints3d+2d"] = "rotations"
+    stride: int = 1                       # window start stride within a sequence
+    frame_step: int = 1                   # the model sees every k-th frame: store fps / k (the
+                                          # paper's fps ablation; evaluation runs the k phases)
+    pad_short: bool = True                # sequences shorter than window: pad (True) or skip
+    clips: tuple[str, ...] | None = None
+    exclude_clips: tuple[str, ...] = ()
+    camera: bool | None = None
+    focal: float = rep.DEFAULT_FOCAL
+    image_size: tuple[int, int] = rep.DEFAULT_IMAGE_SIZE
+    read_threads: int = 2                 # grain threads computing batches in each process
+                                          # (0: in the calling thread, no background work)
+    prefetch_batches: int = 4             # batches buffered ahead (per process; 0 = none)
+
+    def __post_init__(self):
+        if self.representation not in REPRESENTATIONS:
+            raise ValueError(f"DataConfig.representation must be one of {REPRESENTATIONS}, got "
+                             f"{self.representation!r}")
+        if self.window < 1 or self.stride < 1 or self.frame_step < 1:
+            raise ValueError(f"DataConfig: window, stride and frame_step must be >= 1, got "
+                             f"{self.window}, {self.stride}, {self.frame_step}")
+
+    @property
+    def use_camera(self) -> bool:
+        return self.representation.endswith("+2d") if self.camera is None else bool(self.camera)
+
+
+def input_dim(data_cfg: DataConfig, *, num_joints: int) -> int:
+    """Per-frame input size: J*6 (rotations), 3J+6 (keypoints3d), 5J+6 (keypoints3d+2d)."""
+    r = data_cfg.representation
+    if r == "rotations":
+        return 6 * num_joints
+    if r == "keypoints3d":
+        return 3 * num_joints + 6
+    return 5 * num_joints + 6
+
+
+def no_augmentation(aug_cfg: AugmentConfig | None = None) -> AugmentConfig:
+    """The same config with every random augmentation off (validation batches); the camera
+    placement stays but is fixed (middle of the depth range, image centre)."""
+    return dataclasses.replace(aug_cfg or AugmentConfig(), yaw=False, mirror=False,
+                               time_warp=False, reverse=False, random_placement=False)
+
+
+# ============================================================================================
+# store access
+
+def _open_store(store):
+    """A store folder path, or an opened `MotionStore` (returned as is)."""
+    if isinstance(store, (str, os.PathLike)):
+        from posebert_jax.data.store import MotionStore
+        return MotionStore.open(Path(store).expanduser())
+    return store
+
+
+def window_starts(n: int, window: int, stride: int) -> np.ndarray:
+    """(K,) int64 starts of the windows covering frames [0, n): every ``stride`` frames plus one
+    window flush with the end, so the tail is seen; ``[0]`` when n <= window (one window, padded
+    when n < window). The one window-start rule (training windows and sequence evaluation)."""
+    if n <= window:
+        return np.zeros(1, np.int64)
+    starts = np.arange(0, n - window + 1, stride, dtype=np.int64)
+    return np.unique(np.append(starts, n - window))
+
+
+def mean_pose_from_store(store, data_cfg: DataConfig) -> tuple[float, ...]:
+    """Mean 6D pose (J*6 floats) over the training frames (split + clip filters of ``data_cfg``),
+    re-orthonormalised: the regression's start (or its no-visible-frame fallback)."""
+    idx = store.split_sequences(data_cfg.train_split, clips=data_cfg.clips,
+                                exclude_clips=data_cfg.exclude_clips)
+    sums = sum(np.asarray(store.rotations[store.sequence_slice(i)], np.float64).sum(0) for i in idx)
+    count = sum(store.sequences[i].length for i in idx)
+    mean = npr.rotmat_to_sixd(npr.sixd_to_rotmat(sums / count))
+    return tuple(float(v) for v in mean.reshape(-1))
+
+
+class WindowSource:
+    """grain random-access source over the (sequence, start) windows of a store.
+
+    Windows of length ``window`` start every ``stride`` frames (plus one flush with the end of
+    the sequence, so the tail is seen); a sequence shorter than ``window`` gives one window at 0
+    if ``pad_short``. Element i is a dict: ``rot6d`` (L, J, 6) and ``root`` (L, 3) float32 of a
+    span of L = min(context, sequence length) frames containing the window (``context`` >=
+    window leaves room for time-warping faster than real time), ``offset`` = window start - span
+    start, ``seq`` and ``start`` (sequence index and window start in it).
+
+    Pickles without its arrays (each grain worker memory-maps the store's files itself), so a
+    40-hour store is never copied between processes.
+    """
+
+    def __init__(self, store, split: str | Sequence[str], window: int, *, stride: int = 1,
+                 pad_short: bool = True, context: int | None = None,
+                 clips: Sequence[str] | None = None, exclude_clips: Sequence[str] = (),
+                 sequence_filter: Callable[[Any], bool] | None = None):
+        store = _open_store(store)
+        self.window = int(window)
+        self.context = max(int(context or window), self.window)
+        seqs = store.split_sequences(split, clips=clips, exclude_clips=exclude_clips,
+                                     sequence_filter=sequence_filter)
+        seq_idx, starts = [], []
+        for i in seqs:
+            n = int(store.sequences[i].length)
+            if n < self.window and not pad_short:
+                continue
+            st = window_starts(n, self.window, int(stride))
+            seq_idx.append(np.full(len(st), i))
+            starts.append(st)
+        if not seq_idx:
+            raise ValueError(f"{store.path}: split {split!r} has no sequence of at least "
+                             f"{self.window} frames (pad_short=False)")
+        self.seq_index = np.concatenate(seq_idx).astype(np.int64)
+        self.starts = np.concatenate(starts).astype(np.int64)
+        self.seq_start = np.array([s.start for s in store.sequences], np.int64)
+        self.seq_length = np.array([s.length for s in store.sequences], np.int64)
+        self.sequence_names = tuple(str(s.name) for s in store.sequences)
+        self._path = str(store.path)
+        self._arrays = (store.rotations, store.root_translation)
+
+    def __getstate__(self):
+        st = self.__dict__.copy()
+        st["_arrays"] = None  # each process maps the files itself
+        return st
+
+    def _get_arrays(self):
+        if self._arrays is None:
+            p = Path(self._path)
+            self._arrays = (np.load(p / "rotations.npy", mmap_mode="r"),
+                            np.load(p / "root_translation.npy", mmap_mode="r"))
+        return self._arrays
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def __getitem__(self, i: int) -> dict:
+        i = int(i)
+        s, start = int(self.seq_index[i]), int(self.starts[i])
+        n = int(self.seq_length[s])
+        L = min(self.context, n)
+        a = min(start, n - L)  # the span [a, a + L) holds the window and up to L - T frames after
+        rot, root = self._get_arrays()
+        f0 = int(self.seq_start[s]) + a
+        return {"rot6d": np.array(rot[f0:f0 + L], np.float32),
+                "root": np.array(root[f0:f0 + L], np.float32),
+                "offset": start - a, "seq": s, "start": start}
+
+    def __repr__(self):
+        return (f"WindowSource({self._path}, windows={len(self)}, "
+                f"T={self.window}, context={self.context})")
+
+
+# ============================================================================================
+# per-window transform: augment, then perturb
+
+class WindowTransform:
+    """grain random map (callable(element, rng)): draws everything random about one window.
+
+    Why split the work: NumPy pays ~µs per call whatever the array size, so the maths (6D to
+    matrices, slerp, mirror, rotations, noise) runs once per *batch* in `BatchTransform`, ~10x
+    faster than per window; this per-window step only draws the window's random choices (with
+    the window's own generator, so results do not depend on batching or workers) and gathers its
+    source frames. Output (float32 unless noted):
+      rot6d_0, rot6d_1 (T, J, 6) and w (T,): frame t = slerp(rot6d_0[t], rot6d_1[t], w[t])
+        (time-warp at a random speed; time reversal is an index reversal here);
+      root (T, 3) root translation (already interpolated); valid (T,), mask (T,);
+      mirror () 1.0 = mirror this window; yaw () angle (rad); camera (3,) depth, x2d, y2d of the
+      placement (camera mode only); eps (T, J, 3) rotation noise + joint perturbation.
+    """
+
+    def __init__(self, window: int, aug_cfg: AugmentConfig, mask_cfg: MaskConfig, *,
+                 num_joints: int, camera: bool = False, can_mirror: bool = True,
+                 frame_step: int = 1):
+        self.T = int(window)
+        self.frame_step = int(frame_step)  # playback speed factor: every k-th frame
+        self.J = int(num_joints)
+        self.aug = aug_cfg
+        self.mask_cfg = mask_cfg
+        self.camera = camera
+        self.can_mirror = can_mirror and aug_cfg.mirror
+
+    def _times(self, rng, L: int, offset: int) -> tuple[float, float, int]:
+        """(start time in the span, speed, number of valid frames)."""
+        T, a = self.T, self.aug
+        if L < T:  # short sequence: as is, padded
+            return 0.0, 1.0, L
+        speed = float(self.frame_step)
+        if a.time_warp and rng.random() < a.time_warp_prob:
+            speed *= math.exp(rng.uniform(math.log(a.speed_min), math.log(a.speed_max)))
+        speed = min(speed, (L - 1) / max(T - 1, 1))  # cannot play faster than the span allows
+        t0 = min(float(offset), (L - 1) - speed * (T - 1))
+        if speed == self.frame_step:
+            t0 = float(int(round(t0)))  # stay on frames: exact copies
+        return max(t0, 0.0), speed, T
+
+    def __call__(self, element: dict, rng: np.random.Generator) -> dict:
+        T, a = self.T, self.aug
+        rot6d, root = element["rot6d"], element["root"]
+        L = rot6d.shape[0]
+        t0, speed, nvalid = self._times(rng, L, int(element["offset"]))
+        if nvalid == T:
+            i0, i1, w = aug_lib.warp_indices(T, speed, t0, L)
+        else:  # pad by repeating the last frame
+            i0 = i1 = np.minimum(np.arange(T), nvalid - 1)
+            w = np.zeros(T, np.float32)
+        if a.reverse and rng.random() < a.reverse_prob:
+            # reversed playback = the same resampled frames in reverse order
+            r = aug_lib.time_reverse(np.arange(T), nvalid)
+            i0, i1, w = i0[r], i1[r], w[r]
+        tr = root[i0] + w[:, None] * (root[i1] - root[i0])
+        out = {"rot6d_0": rot6d[i0], "rot6d_1": rot6d[i1], "w": w,
+               "root": tr.astype(np.float32),
+               "mirror": np.float32(self.can_mirror and rng.random() < a.mirror_prob),
+               "yaw": np.float32(np.deg2rad(rng.uniform(-a.yaw_range_deg, a.yaw_range_deg))
+                                 if a.yaw else 0.0)}
+        if self.camera:
+            if a.random_placement:
+                cam = [rng.uniform(a.depth_min, a.depth_max),
+                       *rng.uniform(-a.image_extent, a.image_extent, size=2)]
+            else:
+                cam = [0.5 * (a.depth_min + a.depth_max), 0.0, 0.0]
+            out["camera"] = np.asarray(cam, np.float32)
+        out["eps"], out["mask"] = mask_lib.sample_window_perturbation(rng, T, self.J, nvalid,
+                                                                      self.mask_cfg)
+        valid = np.zeros(T, np.float32)
+        valid[:nvalid] = 1.0
+        out["valid"] = valid
+        return out
+
+    random_map = __call__
+
+
+# ============================================================================================
+# representation encoder and the batch-level transform
+
+class InputEncoder:
+    """Rotations (..., T, J, 3, 3) + root (..., T, 3) -> model inputs (..., T, Din) for one
+    representation of one skeleton (picklable; see `representations`).
+
+    "rotations": 6D of every joint. "keypoints3d": FK joint positions -> `keypoints_to_input`
+    (bone lengths normalised to the skeleton's rest lengths; canonical frame from the joint
+    names). "keypoints3d+2d": that plus `project_to_2d` of the (camera-frame) joint positions.
+    ``keypoint_noise`` (metres) is added to the FK positions before encoding.
+    """
+
+    def __init__(self, representation: str, skeleton, *, focal: float = rep.DEFAULT_FOCAL,
+                 image_size=rep.DEFAULT_IMAGE_SIZE, canonical: rep.CanonicalSpec | None = None):
+        if representation not in REPRESENTATIONS:
+            raise ValueError(f"InputEncoder: unknown representation {representation!r}")
+        self.representation = representation
+        self.parents = tuple(int(p) for p in skeleton.parents)
+        self.offsets = np.asarray(skeleton.offsets, np.float32)
+        self.lengths = rep.bone_lengths(self.offsets)
+        self.focal, self.image_size = float(focal), tuple(image_size)
+        self.canonical = None
+        if representation != "rotations":
+            self.canonical = canonical or rep.canonical_spec(skeleton.names)
+
+    def positions(self, rotmats, root) -> np.ndarray:
+        return npr.forward_kinematics(np.asarray(rotmats, np.float32), self.offsets,
+                                      self.parents, np.asarray(root, np.float32))[1]
+
+    def __call__(self, rotmats, root, *, rng: np.random.Generator | None = None,
+                 keypoint_noise: float = 0.0) -> np.ndarray:
+        if self.representation == "rotations":
+            return rep.rotations_to_input(rotmats)
+        p = self.positions(rotmats, root)
+        if keypoint_noise > 0 and rng is not None:
+            p = mask_lib.keypoint_noise(rng, p, keypoint_noise)
+        x = rep.keypoints_to_input(p, self.parents, self.lengths, self.canonical)
+        if self.representation == "keypoints3d+2d":
+            x = np.concatenate([x, rep.project_to_2d(p, self.focal, self.image_size)], -1)
+        return x
+
+    def transl_target(self, root) -> np.ndarray:
+        """(x2d, y2d, log 1/z) of the root joint (offsets[0] + root), camera frame."""
+        return rep.translation_target(np.asarray(root, np.float32) + self.offsets[0],
+                                      self.focal, self.image_size)
+
+
+class BatchTransform:
+    """grain random map (callable(batch, rng)) on a batch of `WindowTransform` outputs: applies
+    the drawn augmentations and perturbations vectorised over the batch -> the final batch dict.
+
+    Order: slerp (time-warp) -> mirror -> yaw -> [camera placement] = clean targets;
+    noisy = targets @ exp(eps) -> frames replaced by other sequences' poses -> encoded inputs
+    (keypoint noise for keypoint representations) -> zeros on masked frames.
+    """
+
+    def __init__(self, encoder: InputEncoder, mask_cfg: MaskConfig, *, up_axis: str = "y",
+                 mirror_spec: MirrorSpec | None = None, camera: bool = False,
+                 aug_cfg: AugmentConfig | None = None):
+        self.encoder = encoder
+        self.mask_cfg = mask_cfg
+        self.up_axis = up_axis
+        self.mirror_spec = mirror_spec
+        self.camera = camera
+        self.min_depth = (aug_cfg or AugmentConfig()).min_depth
+
+    def clean(self, b: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The augmented clean motion (targets) of a batch: (rotmats (B,T,J,3,3), root (B,T,3))."""
+        off = self.encoder.offsets[0]
+        R = npr.sixd_to_rotmat(b["rot6d_0"])
+        w = b["w"]
+        moving = w > 0  # frames between two source frames (time-warped windows only)
+        if moving.any():
+            R1 = npr.sixd_to_rotmat(b["rot6d_1"][moving])
+            R[moving] = npr.slerp_rotmat(R[moving], R1, np.broadcast_to(
+                w[moving][:, None], R1.shape[:-2]))
+        tr = b["root"]
+        flip = b["mirror"] > 0
+        if self.mirror_spec is not None and flip.any():
+            R[flip], tr_m = aug_lib.mirror(R[flip], tr[flip], self.mirror_spec)
+            tr = tr.copy()
+            tr[flip] = tr_m
+        if np.any(b["yaw"]):
+            R, tr = aug_lib.yaw_rotate(R, tr, off, b["yaw"], self.up_axis)
+        if self.camera:
+            c = b["camera"]
+            R, tr = aug_lib.place_in_camera(R, tr, off, depth=c[:, 0], image_xy=c[:, 1:],
+                                            up_axis=self.up_axis, focal=self.encoder.focal,
+                                            image_size=self.encoder.image_size,
+                                            min_depth=self.min_depth)
+        return np.ascontiguousarray(R, np.float32), np.ascontiguousarray(tr, np.float32)
+
+    def __call__(self, batch: dict, rng: np.random.Generator) -> dict:
+        m = self.mask_cfg
+        R, tr = self.clean(batch)
+        noisy = mask_lib.apply_rotation_noise(R, batch["eps"]) if np.any(batch["eps"]) else R
+        if m.random_pose:
+            noisy, _ = mask_lib.replace_with_other_sequence(rng, noisy, m.random_pose_fraction)
+        x = self.encoder(noisy, tr, rng=rng,
+                         keypoint_noise=m.keypoint_noise_std if m.keypoint_noise else 0.0)
+        mask = batch["mask"]
+        out = {"inputs": np.ascontiguousarray(x * mask[..., None], np.float32),
+               "mask": mask, "valid": batch["valid"], "target_rotmats": R, "target_root": tr}
+        if self.camera:
+            out["target_transl"] = self.encoder.transl_target(tr)
+        return out
+
+    random_map = __call__
+
+
+# ============================================================================================
+# datasets
+
+def _up_axis(store, aug_cfg: AugmentConfig) -> str:
+    if aug_cfg.up_axis is not None:
+        return aug_cfg.up_axis
+    up = store.manifest.get("up_axis", "y")
+    if up not in aug_lib.AXES:
+        raise ValueError(f"{store.path}: manifest up_axis {up!r} is not 'x', 'y' or 'z'")
+    return up
+
+
+def _mirror_spec(store, aug_cfg: AugmentConfig, up_axis: str) -> MirrorSpec | None:
+    if not aug_cfg.mirror:
+        return None
+    sk = store.skeleton
+    try:
+        return MirrorSpec.from_skeleton(sk.names, sk.parents, sk.offsets, up_axis=up_axis,
+                                        tolerance=aug_cfg.mirror_tolerance)
+    except ValueError as e:
+        log.warning("%s: mirroring disabled: %s", store.path, e)
+        return None
+
+
+class _PlainArrays:
+    """Batch of (shared-memory) arrays -> batch of ordinary np.ndarray copies."""
+
+    def __call__(self, batch: dict) -> dict:
+        return {k: np.array(v) for k, v in batch.items()}
+
+
+def _warn_if_all_padded(store, src: WindowSource, split) -> None:
+    """A store whose every selected sequence is shorter than the window trains on padding only:
+    say so (with the numbers) instead of training silently on mostly empty windows."""
+    lengths = src.seq_length[np.unique(src.seq_index)]
+    if lengths.max() < src.window:
+        pad = 1.0 - float(np.minimum(lengths, src.window).mean()) / src.window
+        log.warning("%s: every sequence of split %r is shorter than the window (longest %d < %d "
+                    "frames): every training window is padded, %.0f%% of its frames on average; "
+                    "use a smaller data.window or longer sequences", store.path, split,
+                    int(lengths.max()), src.window, 100 * pad)
+
+
+def make_train_dataset(store, split: str | Sequence[str], *, window: int, batch_size: int,
+                       seed: int, data_cfg: DataConfig | None = None,
+                       mask_cfg: MaskConfig | None = None, aug_cfg: AugmentConfig | None = None,
+                       num_workers: int = 0,
+                       sequence_filter: Callable[[Any], bool] | None = None,
+                       shard_index: int = 0, shard_count: int = 1):
+    """The infinite training stream of batches (see the module docstring) as a grain IterDataset.
+
+    ``iter(ds)`` gives an iterator with ``get_state()`` / ``set_state(state)``; the state is a
+    small JSON-serialisable dict, so a resumed run sees exactly the batches it would have seen.
+    store: a folder path or an opened MotionStore (or any object with the same attributes).
+    split: a split name or a list of names; ``data_cfg.clips`` / ``exclude_clips`` and
+    ``sequence_filter`` (a predicate on SequenceInfo, applied once here) select sequences.
+    num_workers > 0 computes batches in that many grain worker processes (spawned: call from
+    under ``if __name__ == "__main__":`` in scripts); the batches are identical to num_workers=0.
+    shard_index / shard_count: this process's share when several read one stream (multi-host
+    data parallelism, `posebert_jax.training.parallel`): batches shard_index, shard_index + shard_count, ...
+    of the stream, so the processes read disjoint windows and together, at each step, exactly the
+    windows of one batch_size * shard_count batch; (0, 1) is the whole stream.
+    """
+    import grain
+
+    data_cfg = data_cfg or DataConfig()
+    mask_cfg = mask_cfg or MaskConfig()
+    aug_cfg = aug_cfg or AugmentConfig()
+    store = _open_store(store)
+    if batch_size < 1:
+        raise ValueError(f"make_train_dataset: batch_size must be >= 1, got {batch_size}")
+    up = _up_axis(store, aug_cfg)
+    camera = data_cfg.use_camera
+    context = int(math.ceil(aug_cfg.max_speed * data_cfg.frame_step * (window - 1))) + 1
+    src = WindowSource(store, split, window, stride=data_cfg.stride, pad_short=data_cfg.pad_short,
+                       context=context, clips=data_cfg.clips, exclude_clips=data_cfg.exclude_clips,
+                       sequence_filter=sequence_filter)
+    _warn_if_all_padded(store, src, split)
+    sk = store.skeleton
+    mirror_spec = _mirror_spec(store, aug_cfg, up)
+    wt = WindowTransform(window, aug_cfg, mask_cfg, num_joints=sk.num_joints, camera=camera,
+                         can_mirror=mirror_spec is not None, frame_step=data_cfg.frame_step)
+    enc = InputEncoder(data_cfg.representation, sk, focal=data_cfg.focal,
+                       image_size=data_cfg.image_size)
+    bt = BatchTransform(enc, mask_cfg, up_axis=up, mirror_spec=mirror_spec, camera=camera,
+                        aug_cfg=aug_cfg)
+    ds = (grain.MapDataset.source(src).seed(int(seed)).shuffle().repeat()
+          .random_map(wt).batch(int(batch_size), drop_remainder=True).random_map(bt))
+    if not 0 <= shard_index < shard_count:
+        raise ValueError(f"make_train_dataset: shard {shard_index} of {shard_count} does not exist")
+    if shard_count > 1:  # lazy: a process computes only its own batches
+        ds = ds[shard_index::shard_count]
+    ids = ds.to_iter_dataset(grain.ReadOptions(num_threads=max(0, data_cfg.read_threads),
+                                               prefetch_buffer_size=max(0, data_cfg.prefetch_batches)))
+    if num_workers > 0:
+        ids = ids.mp_prefetch(grain.MultiprocessingOptions(
+            num_workers=int(num_workers), per_worker_buffer_size=max(1, data_cfg.prefetch_batches)))
+        # worker batches arrive as views of shared memory; plain copies free it at once (and
+        # avoid grain's noisy shared-memory clean-up at interpreter exit)
+        ids = ids.map(_PlainArrays())
+    return ids

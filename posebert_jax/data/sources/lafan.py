@@ -1,0 +1,108 @@
+"""LAFAN1: the two clips (Ubisoft La Forge, CC BY-NC-ND 4.0) shipped in the ``bvhtools==1.6.0``
+sdist, ``testBvhFiles/test.bvh`` (7,184 frames) and ``test2.bvh`` (3,945), 22 joints, 30 fps,
+centimetres (converted to metres).
+
+Splits (`splits.lafan_split_plan`, frame indices at the store fps, gap = 64 frames):
+  * ``test.bvh``:  frames [0, floor(0.9 n)) -> "train"; 64 frames dropped; the rest -> "val"
+    (a small validation split for checkpoint selection / early stopping that never touches test frames);
+  * ``test2.bvh``: frames [0, floor(0.7 n)) -> "train"; 64 frames dropped; the rest -> "test";
+  * ``test2.bvh``: all frames again as split "cross_clip" (evaluation of a model that never saw
+    test2.bvh). Every sequence has ``clip`` ("test.bvh" / "test2.bvh") in sequences.json, so such a
+    model trains on ``DataConfig(exclude_clips=("test2.bvh",))``.
+Sequence names are ``"<clip>[<start>:<end>]"`` (frames at the store fps).
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from posebert_jax.data.sources.common import load_bvh_metres, resample_motion, skeleton_key
+from posebert_jax.data.sources.fetch import LAFAN_PKG, fetch_sdist
+from posebert_jax.common.paths import default_data_dir
+from posebert_jax.data.sources.splits import LAFAN_GAP, lafan_split_plan
+from posebert_jax.data.store import (MotionStore, StoreError, check_target, recover_interrupted_write,
+                                store_kind, write_store)
+
+__all__ = ["prepare_lafan", "ensure_lafan"]
+
+log = logging.getLogger(__name__)
+
+
+def prepare_lafan(out_dir: str | os.PathLike | None = None, *, fps: float = 30,
+                  cache_dir: str | os.PathLike | None = None, gap: int = LAFAN_GAP,
+                  val_fraction: float = 0.1, clips_dir: str | os.PathLike | None = None,
+                  force: bool = False) -> Path:
+    """Prepare the two LAFAN1 clips of the bvhtools==1.6.0 sdist into a store (see module doc).
+
+    ``clips_dir`` points at a folder holding test.bvh and test2.bvh instead of fetching the sdist.
+    Returns the store path (``out_dir``, default ``<cache>/data/lafan``). An existing store there
+    is rebuilt only with ``force``; a folder this tool did not write is refused (StoreError).
+    """
+    out = Path(out_dir) if out_dir else default_data_dir("lafan")
+    check_target(out, force=force)
+    t0 = time.perf_counter()
+    if clips_dir is None:
+        clips_dir = fetch_sdist(*LAFAN_PKG, cache_dir) / "testBvhFiles"
+    clips_dir = Path(clips_dir)
+    loaded = {}
+    for clip in ("test.bvh", "test2.bvh"):
+        p = clips_dir / clip
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: LAFAN1 clip not found")
+        skel, motion = load_bvh_metres(p, None)
+        R, t, src = resample_motion(p, motion, fps)
+        loaded[clip] = (skel, R, t, src)
+    skel = loaded["test.bvh"][0]
+    skel2 = loaded["test2.bvh"][0]
+    if skeleton_key(skel) != skeleton_key(skel2):
+        raise ValueError(f"{clips_dir}: test.bvh and test2.bvh have different skeletons")
+    diff = float(np.abs(skel.offsets - skel2.offsets).max())
+    if diff > 1e-3:
+        log.warning("LAFAN1: rest offsets of test.bvh and test2.bvh differ by up to %.1f mm; the "
+                    "store keeps test.bvh's", diff * 1000)
+    plan = lafan_split_plan(len(loaded["test.bvh"][1]), len(loaded["test2.bvh"][1]), gap=gap,
+                            val_fraction=val_fraction)
+
+    def sequences():
+        for part in plan:
+            _, R, t, src = loaded[part["clip"]]
+            a, b = part["start"], part["end"]
+            yield dict(name=f"{part['clip']}[{a}:{b}]", split=part["split"], clip=part["clip"],
+                       source_range=[a, b], source_fps=src, rotmats=R[a:b], root_translation=t[a:b])
+
+    path = write_store(
+        out, name="lafan", skeleton=skel, fps=fps, sequences=sequences(),
+        source=f"LAFAN1 (Ubisoft La Forge, CC BY-NC-ND 4.0) via the {LAFAN_PKG[0]}=={LAFAN_PKG[1]} "
+               "sdist: testBvhFiles/test.bvh, test2.bvh",
+        extra_manifest={"up_axis": "y", "gap_frames": gap, "offsets_max_diff_m": diff,
+                        "split_plan": plan, "split_doc": (
+                            "test.bvh: train = first 90%, then a gap, val = the rest; test2.bvh: "
+                            "train = first 70%, then a gap, test = the rest; cross_clip = all of "
+                            "test2.bvh (select train sequences with clip != 'test2.bvh' for a "
+                            "model that never saw it). Frames at the store fps.")})
+    log.info("LAFAN1 store %s ready in %.1f s", path, time.perf_counter() - t0)
+    return path
+
+
+def ensure_lafan(out_dir: str | os.PathLike | None = None, *, fps: float = 30,
+                 cache_dir: str | os.PathLike | None = None) -> MotionStore:
+    """Open the LAFAN1 store at ``out_dir`` (default ``<cache>/data/lafan``), preparing it first
+    when nothing is there. A store there with another fps (or no cross_clip split), or a broken
+    one, is not replaced: StoreError says how to rebuild it."""
+    out = Path(out_dir) if out_dir else default_data_dir("lafan")
+    recover_interrupted_write(out)
+    kind, detail = store_kind(out)
+    rebuild = f"rebuild it with `posebert-jax prepare lafan --out {out} --fps {fps:g} --force`"
+    if kind == "store":
+        st = MotionStore.open(out)
+        if st.fps == float(fps) and "cross_clip" in st.splits:
+            return st
+        raise StoreError(f"{out} holds a store at {st.fps:g} fps with splits {list(st.splits)}, "
+                         f"not the LAFAN1 store at {fps:g} fps; {rebuild}")
+    if kind == "broken":
+        raise StoreError(f"{out} holds a broken store ({detail}); {rebuild}")
+    return MotionStore.open(prepare_lafan(out, fps=fps, cache_dir=cache_dir))

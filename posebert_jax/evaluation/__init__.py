@@ -1,0 +1,1 @@
+"""Metrics, non-learned baselines, evaluation tasks and reports."""

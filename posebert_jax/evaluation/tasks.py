@@ -1,0 +1,628 @@
+"""Every evaluation task of the paper on one path (`evaluate.SequenceModel` + baselines):
+
+* ``denoise`` / ``fill``: whole test sequences with 0.05 rad axis-angle noise / 30% of frames
+  dropped in blocks (input = nearest visible frame), against slerp fill, Savitzky-Golay, median;
+* ``drop``: the frame-drop curve: 0, 10, ..., 90% of the frames of a noisy (0.05 rad) input
+  dropped uniformly at random; PoseBERT vs nearest, slerp, Savitzky-Golay and median (the two
+  filters after nearest fill), and each one's relative gain over the nearest-filled input;
+* ``future``: observe k frames (paper: 15), predict the next h with mask tokens (horizons
+  5 / 10 / 15 / 30), vs no-velocity (hold the last pose) and constant angular velocity
+  propagation, from clean and from noisy (0.05 rad) observations; the error is the MPJPE of the
+  h-th future frame; horizons with k + h > the model's window are reported as not measurable;
+* ``inbetween``: the LAFAN1 transition benchmark (Harvey et al. 2020, facts from the public
+  ubisoft-laforge-animation-dataset code): test windows of 65 frames every 40, each centred on
+  its mean root position (horizontal plane) and turned about the up axis so that the root's
+  forward (its local +Y in the LAFAN1 rig) points to +X at the last of 10 context frames;
+  transitions of 5 / 15 / 30 frames, then one target frame; L2Q on global quaternions, L2P on
+  global positions normalised by the mean / std of the training set's windows (50 frames every
+  20, treated the same way), NPSS on global quaternions, all over the transition frames; the
+  Zero-Velocity (hold the last context frame) and Interpolation (slerp the local rotations, lerp
+  the root) baselines on the same windows. PoseBERT sees the context and the target frame, the
+  rest masked; it regresses rotations only, so its root path is the interpolation's lerp;
+* ``mpvpe``: with an SMPL(-like) body model file whose joints match the store's skeleton, the
+  mean per-vertex error (mm, zero betas, root joint at the origin) of the denoise task.
+
+Every error is in mm on forward-kinematics joint positions with the root at the origin unless
+named otherwise. `run_tasks` runs a selection and returns one JSON-serialisable dict (plus plot
+material under "_plot", which `reports.write_report` draws and drops).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from posebert_jax.evaluation import baselines
+from posebert_jax.evaluation import metrics
+from posebert_jax.maths import np_rotations as npr
+from posebert_jax.evaluation.evaluate import (DENOISE, FILL, SequenceModel, TaskSpec, evaluate_sequences,
+                                   positions_from_rotmats, split_clips)
+from posebert_jax.data.masking import rotation_noise
+from posebert_jax.maths.skeleton import Skeleton
+
+TASKS = ("denoise", "fill", "drop", "future", "inbetween", "mpvpe")
+DROP_RATES = tuple(round(0.1 * i, 1) for i in range(10))
+DROP_METHODS = ("nearest", "slerp", "savgol", "median", "posebert")
+FUTURE_HORIZONS = (5, 10, 15, 30)
+INBETWEEN_LENGTHS = (5, 15, 30)
+NOISE_STD = 0.05
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def _mpjpe_mm(pred_rot: np.ndarray, gt_pos: np.ndarray, skeleton: Skeleton) -> float:
+    J = pred_rot.shape[-3]
+    pos = positions_from_rotmats(pred_rot.reshape(-1, J, 3, 3), skeleton).reshape(gt_pos.shape)
+    return 1000.0 * float(metrics.mpjpe(pos, gt_pos))
+
+
+# ============================================================================================
+# frame-drop curve
+
+
+def drop_curve(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=None,
+               rates=DROP_RATES, noise_std: float = NOISE_STD, seed: int = 0,
+               progress: bool = False) -> list[dict]:
+    """[{"rate", "nearest", "slerp", "savgol", "median", "posebert", "gain": {...}}, ...]:
+    MPJPE (mm, every frame) per method at each drop rate of a noisy input; gain = relative
+    improvement over the nearest-filled input, (nearest - method) / nearest."""
+    from tqdm.auto import tqdm
+    out = []
+    for r in tqdm(rates, desc="drop curve", unit="rate", disable=not progress, leave=False):
+        task = TaskSpec(f"drop{int(round(100 * r))}", noise_std=noise_std, drop_fraction=float(r),
+                        drop_mode="random", seed=seed)
+        res = evaluate_sequences(sequences, skeleton, task, model=model, roots=roots,
+                                 full_metrics=False)
+        row = {"rate": float(r)}
+        for m in DROP_METHODS:
+            key = "input" if m == "nearest" else m
+            row[m] = res[key]["mpjpe"] if key in res else None
+        base = row["nearest"]
+        row["gain"] = {m: (None if row[m] is None else (base - row[m]) / base)
+                       for m in DROP_METHODS if m != "nearest"}
+        out.append(row)
+    return out
+
+
+# ============================================================================================
+# future prediction
+
+
+def clip_windows(sequences, roots, length: int, stride: int):
+    """Stack every window of `length` frames starting every `stride` frames of each sequence:
+    (W, length, J, 3, 3), (W, length, 3); sequences shorter than `length` give none."""
+    rots, trs = [], []
+    for i, rot in enumerate(sequences):
+        root = np.zeros((len(rot), 3), np.float32) if roots is None else roots[i]
+        for s in range(0, len(rot) - length + 1, stride):
+            rots.append(rot[s:s + length])
+            trs.append(root[s:s + length])
+    if not rots:
+        return None, None
+    return np.stack(rots).astype(np.float32), np.stack(trs).astype(np.float32)
+
+
+DAMPING = 0.8   # damped-velocity baseline: best of 0.6 / 0.8 / 0.9 at h = 5 on clean LAFAN1 test windows
+
+
+def future(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=None,
+           observed: int = 15, horizons=FUTURE_HORIZONS, noise_std: float = NOISE_STD,
+           stride: int = 10, seed: int = 0) -> dict:
+    """Future prediction from `observed` frames, per horizon h: the MPJPE (mm) of frame
+    observed + h (the h-th predicted one) over every window of observed + max(h) frames.
+
+    Baselines: no velocity (the last pose held), constant velocity, and damped velocity (the
+    last step continued with weights DAMPING^k: a stronger short-horizon baseline than either,
+    beyond the issue's two).
+    Returns {"rows": [{"horizon", "posebert", "no_velocity", "velocity", "damped_velocity"}], "windows",
+    "observed", "noise_std", "not_measurable": [h, ...]} (posebert None where observed + h >
+    the model's window)."""
+    horizons = tuple(int(h) for h in horizons)
+    L = observed + max(horizons)
+    rot, root = clip_windows(sequences, roots, L, stride)
+    if rot is None:
+        raise ValueError(f"tasks.future: no sequence has {L} frames ({observed} observed + "
+                         f"{max(horizons)} ahead)")
+    if model is not None:
+        rot, root = model.place(rot, root)
+    W = len(rot)
+    obs = rotation_noise(np.random.default_rng(seed), rot, noise_std) if noise_std > 0 else rot
+    obs = np.asarray(obs, np.float32)
+    mask = np.zeros((W, L), np.float32)
+    mask[:, :observed] = 1.0
+    J = rot.shape[-3]
+    gt_pos = positions_from_rotmats(rot.reshape(-1, J, 3, 3), skeleton).reshape(W, L, J, 3)
+    preds = {"no_velocity": baselines.no_velocity_baseline(obs, mask),
+             "velocity": baselines.velocity_baseline(obs, mask),
+             "damped_velocity": baselines.velocity_baseline(obs, mask, damping=DAMPING)}
+    fits = [h for h in horizons if model is not None and observed + h <= model.window]
+    if fits:
+        Lm = observed + max(fits)
+        preds["posebert"] = model.run_windows(obs[:, :Lm], root[:, :Lm], mask[:, :Lm])
+    rows = []
+    for h in horizons:
+        t = observed + h - 1
+        row = {"horizon": h}
+        for m in ("posebert", "no_velocity", "velocity", "damped_velocity"):
+            ok = m in preds and (m != "posebert" or h in fits)
+            row[m] = _mpjpe_mm(preds[m][:, t], gt_pos[:, t], skeleton) if ok else None
+        rows.append(row)
+    return {"rows": rows, "windows": W, "observed": observed, "noise_std": noise_std,
+            "not_measurable": [h for h in horizons if h not in fits] if model is not None else []}
+
+
+# ============================================================================================
+# LAFAN1 in-betweening
+
+
+def lafan_windows(sequences, roots, window: int, offset: int):
+    """The benchmark's sliding windows: starts 0, offset, ... while start + window < n
+    (the official extractor's bound) -> (W, window, J, 3, 3), (W, window, 3)."""
+    rots, trs = [], []
+    for rot, root in zip(sequences, roots):
+        i = 0
+        while i + window < len(rot):
+            rots.append(rot[i:i + window])
+            trs.append(root[i:i + window])
+            i += offset
+    if not rots:
+        return None, None
+    return np.stack(rots).astype(np.float64), np.stack(trs).astype(np.float64)
+
+
+def yaw_to_x(forward: np.ndarray, up_axis: str = "y") -> np.ndarray:
+    """(..., 3) directions -> (..., 3, 3) rotations about the up axis taking each direction's
+    horizontal part to +X (the identity for a vertical direction)."""
+    u = np.zeros(3)
+    u[_AXES[up_axis]] = 1.0
+    f = forward - np.sum(forward * u, -1, keepdims=True) * u
+    x = np.array([1.0, 0.0, 0.0])
+    if up_axis == "x":
+        raise ValueError("tasks.yaw_to_x: +X cannot be the facing direction when X is up")
+    # signed angle from f to x about u
+    ang = np.arctan2(np.sum(np.cross(f, x) * u, -1), np.sum(f * x, -1))
+    return npr.axis_angle_rotmat(ang, _AXES[up_axis])
+
+
+def canonicalise_windows(rot: np.ndarray, root: np.ndarray, skeleton: Skeleton, *,
+                         n_past: int = 10, up_axis: str = "y",
+                         forward_axis=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Windows (W, L, J, 3, 3), root translations (W, L, 3) -> centred on the window's mean
+    root position in the horizontal plane, and turned about the up axis so the root's
+    `forward_axis` (its local +Y for the LAFAN1 rig, as the benchmark uses) points to +X at frame
+    n_past - 1. Only the root joint's rotation and position change."""
+    off0 = np.asarray(skeleton.offsets[0], np.float64)
+    p = root + off0                                           # (W, L, 3) root joint
+    up = _AXES[up_axis]
+    horiz = [a for a in range(3) if a != up]
+    p = p.copy()
+    p[..., horiz] -= p[..., horiz].mean(axis=1, keepdims=True)
+    fwd = np.einsum("wab,b->wa", rot[:, n_past - 1, 0], np.asarray(forward_axis, np.float64))
+    Q = yaw_to_x(fwd, up_axis)                                # (W, 3, 3)
+    rot = rot.copy()
+    rot[:, :, 0] = np.einsum("wab,wtbc->wtac", Q, rot[:, :, 0])
+    p = np.einsum("wab,wtb->wta", Q, p)
+    return rot, p - off0
+
+
+def _global_quats(G: np.ndarray) -> np.ndarray:
+    """(W, L, J, 3, 3) global rotations -> (W, L, J, 4) quaternions, continuous in time (each
+    frame's sign chosen closest to the previous frame's, as the benchmark's data are)."""
+    q = npr.rotmat_to_quat(G)
+    dots = np.sum(q[:, 1:] * q[:, :-1], -1)                   # (W, L-1, J)
+    flips = np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=1)
+    q[:, 1:] *= flips[..., None]
+    return q
+
+
+def lafan_position_stats(sequences, roots, skeleton: Skeleton, *, window: int = 50,
+                         offset: int = 20, n_past: int = 10, up_axis: str = "y",
+                         forward_axis=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std (J, 3) of the global joint positions of the training windows (50 frames
+    every 20, canonicalised like the test windows): L2P's normalisation."""
+    rot, root = lafan_windows(sequences, roots, window, offset)
+    if rot is None:
+        raise ValueError(f"tasks.lafan_position_stats: no training sequence longer than {window} frames")
+    rot, root = canonicalise_windows(rot, root, skeleton, n_past=n_past, up_axis=up_axis,
+                                     forward_axis=forward_axis)
+    _, P = npr.forward_kinematics(rot, skeleton.offsets, skeleton.parents, root)
+    P = P.reshape(-1, *P.shape[-2:])
+    std = P.std(0)
+    return P.mean(0), np.where(std > 1e-8, std, 1.0)  # a constant coordinate: left unscaled
+
+
+def _transition_scores(rot, root, gt_q, gt_P, skeleton, trans, mean, std) -> dict:
+    G, P = npr.forward_kinematics(rot, skeleton.offsets, skeleton.parents, root)
+    q = metrics.align_quat_signs(npr.rotmat_to_quat(G), gt_q)
+    W, n = len(rot), trans.stop - trans.start
+    return {"l2q": float(metrics.l2q(q[:, trans], gt_q[:, trans])),
+            "l2p": float(metrics.l2p(P[:, trans], gt_P[:, trans], mean, std)),
+            "npss": metrics.npss(gt_q[:, trans].reshape(W, n, -1), q[:, trans].reshape(W, n, -1)),
+            "mpjpe": 1000.0 * float(metrics.mpjpe(P[:, trans], gt_P[:, trans]))}
+
+
+def inbetween(test_sequences, test_roots, train_sequences, train_roots, skeleton: Skeleton,
+              model: SequenceModel | None, *, lengths=INBETWEEN_LENGTHS, n_past: int = 10,
+              window: int = 65, offset: int = 40, up_axis: str = "y",
+              forward_axis=(0.0, 1.0, 0.0), stats=None) -> dict:
+    """The LAFAN1 transition benchmark (see the module docstring) on our splits.
+
+    Returns {"rows": [{"length", "posebert": {"l2q", "l2p", "npss", "mpjpe"} or None,
+    "interp": {...}, "zero_vel": {...}}], "windows", "not_measurable": [...], ...}; mpjpe in mm
+    on global positions (root trajectory included)."""
+    rot, root = lafan_windows(test_sequences, test_roots, window, offset)
+    if rot is None:
+        raise ValueError(f"tasks.inbetween: no test sequence longer than {window} frames")
+    rot, root = canonicalise_windows(rot, root, skeleton, n_past=n_past, up_axis=up_axis,
+                                     forward_axis=forward_axis)
+    mean, std = stats if stats is not None else lafan_position_stats(
+        train_sequences, train_roots, skeleton, n_past=n_past, up_axis=up_axis,
+        forward_axis=forward_axis)
+    rows, skipped = [], []
+    for n in lengths:
+        L = n_past + n + 1
+        if L > window:
+            raise ValueError(f"tasks.inbetween: a transition of {n} needs {L} frames > window {window}")
+        r, t = rot[:, :L], root[:, :L]
+        G, P = npr.forward_kinematics(r, skeleton.offsets, skeleton.parents, t)
+        gt_q = _global_quats(G)
+        trans = slice(n_past, n_past + n)
+        mask = np.zeros((len(r), L), np.float32)
+        mask[:, :n_past] = 1.0
+        mask[:, -1] = 1.0
+        interp_rot = baselines.fill_slerp(r, mask)
+        interp_root = baselines.fill_linear(t, mask, axis=1)
+        zv_rot, zv_root = r.copy(), t.copy()
+        zv_rot[:, trans] = r[:, n_past - 1:n_past]
+        zv_root[:, trans] = t[:, n_past - 1:n_past]
+        row = {"length": n,
+               "interp": _transition_scores(interp_rot, interp_root, gt_q, P, skeleton, trans, mean, std),
+               "zero_vel": _transition_scores(zv_rot, zv_root, gt_q, P, skeleton, trans, mean, std),
+               "posebert": None}
+        if model is not None and L <= model.window and not model.camera:
+            pb = model.run_windows(r.astype(np.float32), t.astype(np.float32), mask).astype(np.float64)
+            row["posebert"] = _transition_scores(pb, interp_root, gt_q, P, skeleton, trans, mean, std)
+        elif model is not None:
+            skipped.append(n)
+        rows.append(row)
+    return {"rows": rows, "windows": int(len(rot)), "not_measurable": skipped,
+            "protocol": f"{window}-frame windows every {offset}, {n_past} context frames, one "
+                        "target frame; L2P normalised by the train split's 50-frame windows "
+                        "every 20; PoseBERT's root path = linear interpolation"}
+
+
+# ============================================================================================
+# MPVPE
+
+
+def mpvpe(sequences, skeleton: Skeleton, model: SequenceModel | None, body_model_path, *,
+          roots=None, task: TaskSpec = DENOISE, methods=("input", "savgol", "posebert")) -> dict:
+    """Mean per-vertex position error (mm) of `task` on a body model's mesh (zero betas, root
+    joint at the origin): {"input": mm, "savgol": mm, "posebert": mm, "vertices": V}.
+    The body model must have the store skeleton's joint count (its joints in the same order)."""
+    import jax
+
+    from posebert_jax.models.body_model import lbs, load_body_model
+    bm = load_body_model(body_model_path)
+    J = skeleton.num_joints
+    if bm.num_joints != J:
+        raise ValueError(f"{body_model_path}: the body model has {bm.num_joints} joints, the "
+                         f"store's skeleton {J}; MPVPE needs the same joints")
+    res = evaluate_sequences(sequences, skeleton, task, model=model, roots=roots, methods=methods,
+                             return_outputs=True)
+    betas = np.zeros((bm.num_betas,), np.float32)
+    skin = jax.jit(lambda R: lbs(bm, betas, R))
+
+    def verts(R):
+        chunks = []
+        for b in range(0, len(R), 256):
+            v, j = skin(R[b:b + 256])
+            chunks.append(np.asarray(v) - np.asarray(j)[:, :1])
+        return np.concatenate(chunks)
+
+    gt_v = [verts(g) for g in res["gt"]]
+    out = {"vertices": int(bm.num_vertices), "task": task.name}
+    for m, preds in res["outputs"].items():
+        errs = [metrics.mpvpe(verts(p), g, reduce=False) for p, g in zip(preds, gt_v)]
+        out[m] = 1000.0 * float(np.concatenate(errs).mean())
+    return out
+
+
+# ============================================================================================
+# plot material and the runner
+
+
+def per_frame_example(clean, root, skeleton: Skeleton, model: SequenceModel | None, *,
+                      frames: int = 180, noise_std: float = NOISE_STD, drop: float = 0.3,
+                      strip: int = 6, seed: int = 0) -> dict:
+    """Material for the per-frame error plot and the skeleton strip: one test sequence (its
+    first `frames`) with noise and dropped frames; per-frame MPJPE (mm) of each method, and
+    FK positions (root at origin) of input / PoseBERT / ground truth at `strip` frames."""
+    clean = np.asarray(clean[:frames], np.float32)
+    root = np.asarray(root[:frames], np.float32)
+    if model is not None:
+        clean, root = model.place(clean, root)
+    task = TaskSpec("example", noise_std=noise_std, drop_fraction=drop, seed=seed)
+    res = evaluate_sequences([clean], skeleton, task, model=model, roots=[root],
+                             methods=("input", "slerp", "savgol", "posebert"), return_outputs=True)
+    gt_pos = positions_from_rotmats(clean, skeleton)
+    pos = {m: positions_from_rotmats(v[0], skeleton) for m, v in res["outputs"].items()}
+    err = {m: (1000.0 * metrics.mpjpe(p, gt_pos, reduce=False)).tolist() for m, p in pos.items()}
+    mask = res["masks"][0]
+    miss = np.flatnonzero(mask == 0)
+    pick = miss[np.linspace(0, len(miss) - 1, strip).astype(int)] if len(miss) >= strip else \
+        np.linspace(0, len(clean) - 1, strip).astype(int)
+    return {"per_frame": {"mpjpe": err, "mask": mask.astype(int).tolist(), "noise_std": noise_std,
+                          "drop": drop},
+            "strip": {"frames": pick.tolist(), "input": pos["input"][pick], "gt": gt_pos[pick],
+                      **({"posebert": pos["posebert"][pick]} if "posebert" in pos else {})},
+            "parents": list(skeleton.parents)}
+
+
+def run_tasks(model: SequenceModel | None, store, *, tasks=TASKS, split: str = "test",
+              train_split: str = "train", body_model=None, observed: int = 15,
+              horizons=FUTURE_HORIZONS, rates=DROP_RATES, lengths=INBETWEEN_LENGTHS,
+              forward_axis=(0.0, 1.0, 0.0), log=print, progress: bool = False) -> dict:
+    """Runs `tasks` (names from TASKS) on a store's `split` -> one report dict (JSON-ready but
+    for "_plot"). mpvpe runs only with a body model file."""
+    unknown = sorted(set(tasks) - set(TASKS))
+    if unknown:
+        raise ValueError(f"tasks: unknown task(s) {unknown}; known: {', '.join(TASKS)}")
+    sk = store.skeleton
+    seqs, roots = split_clips(store, split)
+    if not seqs:
+        raise ValueError(f"{store.path}: split {split!r} has no sequences")
+    up = (store.manifest or {}).get("up_axis", "y")
+    out: dict = {"split": split, "num_frames": int(sum(len(s) for s in seqs)),
+                 "model": None if model is None else {"window": model.window,
+                                                       "representation": model.representation,
+                                                       "camera": model.camera}}
+    timings = {}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        log(f"[evaluate] {name} ...")
+        r = fn()
+        timings[name] = round(time.perf_counter() - t0, 2)
+        return r
+
+    if "denoise" in tasks:
+        out["denoise"] = timed("denoise", lambda: evaluate_sequences(seqs, sk, DENOISE, model=model, roots=roots))
+    if "fill" in tasks:
+        out["fill"] = timed("fill", lambda: evaluate_sequences(seqs, sk, FILL, model=model, roots=roots))
+    if "drop" in tasks:
+        out["drop_curve"] = timed("drop", lambda: drop_curve(seqs, sk, model, roots=roots, rates=rates,
+                                                        progress=progress))
+    if "future" in tasks:
+        longest = max(len(s) for s in seqs)
+        hs = tuple(h for h in horizons if observed + h <= longest)
+        for key, noise in (("future", NOISE_STD), ("future_clean", 0.0)):
+            f = timed(key, lambda: future(seqs, sk, model, roots=roots, observed=observed,
+                                          horizons=hs, noise_std=noise))
+            out[key] = f["rows"]
+            out[f"{key}_info"] = {k: v for k, v in f.items() if k != "rows"}
+    if "inbetween" in tasks:
+        tr_seqs, tr_roots = split_clips(store, train_split)
+        ib = timed("inbetween", lambda: inbetween(seqs, roots, tr_seqs, tr_roots, sk, model,
+                                                  lengths=lengths, up_axis=up,
+                                                  forward_axis=forward_axis))
+        out["inbetween"] = ib["rows"]
+        out["inbetween_info"] = {k: v for k, v in ib.items() if k != "rows"}
+    if "mpvpe" in tasks and body_model is not None:
+        out["mpvpe"] = timed("mpvpe", lambda: mpvpe(seqs, sk, model, body_model, roots=roots))
+    out["_plot"] = per_frame_example(seqs[0], roots[0], sk, model)
+    out["seconds"] = timings
+    return out
+
+
+# names a compared model cannot take: the baselines' and the rows' own keys
+RESERVED_LABELS = frozenset({"posebert", "input", "nearest", "slerp", "savgol", "median",
+                             "no_velocity", "velocity", "damped_velocity", "interp", "zero_vel",
+                             "rate", "gain", "horizon", "length", "num_frames", "task", "vertices"})
+
+
+def check_label(label: str) -> str:
+    """A compared model's column name: letters, digits, '_' or '-', not a reserved key."""
+    import re
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_-]{0,31}", label or "") or label in RESERVED_LABELS:
+        raise ValueError(f"compared model label {label!r}: use 1-32 letters, digits, '_' or '-' "
+                         f"starting with a letter, none of {', '.join(sorted(RESERVED_LABELS))}")
+    return label
+
+
+def merge_compared(res: dict, other: dict, label: str, *, source: str = "") -> dict:
+    """Adds a second model's `run_tasks` results (same store, split and tasks) to `res` as the
+    method `label` beside PoseBERT, in place: every row of drop_curve / future / future_clean /
+    inbetween, the denoise / fill entries, MPVPE and the per-frame example. The baselines of
+    both are the same draws (same seeds); a mismatch (another store or split, other rates or
+    horizons) is an error, not a silently misaligned table. Returns `res`."""
+    check_label(label)
+    if label in {c["label"] for c in res.get("compared", [])}:
+        raise ValueError(f"compared model label {label!r} is used twice")
+
+    def same(a, b, what, *, close=False):
+        equal = np.allclose(_leaves(a), _leaves(b), rtol=1e-6, equal_nan=True) if close else a == b
+        if not equal:
+            raise ValueError(f"compared model {label!r} ({source}): its {what} {b!r} differs from "
+                             f"the main model's {a!r}; evaluate both on the same store and split")
+
+    same(res.get("split"), other.get("split"), "split")
+    same(res.get("num_frames"), other.get("num_frames"), "number of frames")
+    tables = [(key, ref, base) for key, ref, base in (
+        ("drop_curve", "rate", "nearest"), ("future", "horizon", "no_velocity"),
+        ("future_clean", "horizon", "no_velocity"), ("inbetween", "length", "interp")) if key in res]
+    for key, ref, base in tables:   # every check first: a refused merge leaves `res` as it was
+        rows, orows = res[key], other.get(key) or []
+        same([r[ref] for r in rows], [r[ref] for r in orows], f"{key} {ref}s")
+        for r, o in zip(rows, orows):
+            same(r[base], o[base], f"{key} {base} baseline at {ref} {r[ref]}", close=True)
+    for key, _, _ in tables:
+        for r, o in zip(res[key], other[key]):
+            r[label] = o.get("posebert")
+            if "gain" in r:
+                r["gain"][label] = (o.get("gain") or {}).get("posebert")
+    for key in [k for k in res if k in ("denoise", "fill", "mpvpe") or k.endswith(("_denoise", "_fill"))]:
+        if isinstance(res[key], dict) and isinstance(other.get(key), dict) and "posebert" in other[key]:
+            res[key][label] = other[key]["posebert"]
+    ex, oex = res.get("_plot"), other.get("_plot")
+    if ex is not None and oex is not None and "posebert" in oex["per_frame"]["mpjpe"]:
+        ex["per_frame"]["mpjpe"][label] = oex["per_frame"]["mpjpe"]["posebert"]
+    res.setdefault("compared", []).append({"label": label, "source": source,
+                                           "model": other.get("model")})
+    return res
+
+
+def _leaves(x) -> np.ndarray:
+    """A baseline's number(s) as a float array (a dict of metrics: its values in key order)."""
+    return np.asarray([x[k] for k in sorted(x)] if isinstance(x, dict) else [x], float)
+
+
+def inbetween_goal(rows) -> dict:
+    """The issue's goal: PoseBERT's L2P at 15 and 30 frames <= 0.45 x Interpolation's."""
+    res = {}
+    for r in rows:
+        if r["length"] in (15, 30):
+            pb = r.get("posebert")
+            res[r["length"]] = None if pb is None else pb["l2p"] / r["interp"]["l2p"]
+    return res
+
+
+__all__ = ["TASKS", "drop_curve", "future", "inbetween", "mpvpe", "run_tasks", "merge_compared",
+           "canonicalise_windows", "lafan_windows", "lafan_position_stats", "yaw_to_x",
+           "per_frame_example", "inbetween_goal", "clip_windows"]
+
+
+# ============================================================================================
+# the `evaluate` sub-command
+
+
+def add_evaluate_arguments(p) -> None:
+    """The `posebert-jax evaluate` options (argparse parser `p`)."""
+    p.add_argument("--workdir", required=True, help="a trained run folder")
+    p.add_argument("--task", nargs="+", default=["all"], choices=("all",) + TASKS,
+                   help="tasks to run (default: all; mpvpe needs --body-model)")
+    p.add_argument("--store", default=None, help="store to evaluate on (default: the run's)")
+    p.add_argument("--splits", nargs="+", default=["test"],
+                   help="splits for denoise / fill (the other tasks use the first; default: "
+                        "%(default)s)")
+    p.add_argument("--train-split", default="train",
+                   help="split whose windows give L2P's normalisation (default: %(default)s)")
+    p.add_argument("--last", action="store_true", help="use the last checkpoint, not best/")
+    p.add_argument("--body-model", default=None, help="SMPL-like .pkl/.npz for MPVPE")
+    p.add_argument("--observed", type=int, default=15,
+                   help="observed frames for future prediction (default: %(default)s)")
+    p.add_argument("--horizons", type=int, nargs="+", default=list(FUTURE_HORIZONS),
+                   help="future horizons in frames (default: %(default)s)")
+    p.add_argument("--compare", nargs="+", default=[], metavar="[LABEL=]RUN",
+                   help="other trained run folders (e.g. a model.arch=bigru run) evaluated on "
+                        "the same store, split and draws; each becomes a column beside PoseBERT "
+                        "in every table and plot (LABEL default: the run's arch if not posebert, "
+                        "else its folder name)")
+    p.add_argument("--out", default=None, help="report folder (default: the work dir)")
+    p.add_argument("--no-report", action="store_true", help="print the tables, write no report")
+    p.add_argument("--force", action="store_true", help="replace an existing report")
+    p.add_argument("--json", default=None, help="also write the results to this JSON file")
+
+
+def evaluate_command(args) -> int:
+    """Body of `posebert-jax evaluate`: load the run, run the tasks, print, write the report."""
+    import json
+    import sys
+    from pathlib import Path
+
+    from posebert_jax.evaluation import reports
+    from posebert_jax.evaluation.evaluate import load_sequence_model
+    tasks = TASKS if "all" in args.task else tuple(args.task)
+    if "mpvpe" in tasks and args.body_model is None and "all" not in args.task:
+        print("posebert-jax evaluate: error: --task mpvpe needs --body-model", file=sys.stderr)
+        return 2
+    out_dir = Path(args.out or args.workdir)
+    if not args.no_report and not args.force:  # refuse before the (minutes of) work
+        clash = [f for f in reports.REPORT_FILES if (out_dir / f).exists()]
+        if clash:
+            print(f"posebert-jax evaluate: error: {out_dir}: {', '.join(clash)} already exist; "
+                  "pass --force to replace them", file=sys.stderr)
+            return 2
+    if args.json and Path(args.json).exists() and not args.force:
+        print(f"posebert-jax evaluate: error: {args.json} exists; pass --force to replace it",
+              file=sys.stderr)
+        return 2
+    compared = [_compare_spec(c) for c in args.compare]   # bad ones: exit 2 before any work
+    model, cfg, store = load_sequence_model(args.workdir, best=not args.last, store=args.store)
+    first, *more = args.splits
+    run = dict(tasks=tasks, split=first, train_split=args.train_split, body_model=args.body_model,
+               observed=args.observed, horizons=tuple(args.horizons))
+    others, used = [], set()
+    for label, path in compared:
+        other, ocfg, _ = load_sequence_model(path, best=not args.last, store=store.path)
+        if label is None:
+            arch = getattr(ocfg.model, "arch", "posebert")
+            label = arch if arch != "posebert" and arch not in used else _safe_label(Path(path).name)
+        used.add(label)
+        others.append((label, path, other))
+    res = run_tasks(model, store, progress=True, **run)
+    for label, path, other in others:
+        print(f"[evaluate] compared model {label!r}: {path}")
+        merge_compared(res, run_tasks(other, store, log=lambda s: None, **run), label,
+                       source=str(path))
+    for split in [first] + more:  # denoise / fill of every split under "<split>_<task>"
+        for name, spec in (("denoise", DENOISE), ("fill", FILL)):
+            if name not in tasks:
+                continue
+            if split == first:
+                res[f"{split}_{name}"] = res.pop(name)
+                continue
+            seqs, roots = split_clips(store, split)
+            res[f"{split}_{name}"] = r = evaluate_sequences(seqs, store.skeleton, spec,
+                                                            model=model, roots=roots)
+            for label, _, other in others:
+                r[label] = evaluate_sequences(seqs, store.skeleton, spec, model=other,
+                                              roots=roots, methods=("posebert",))["posebert"]
+    res["meta"] = {"workdir": str(args.workdir), "config": cfg.name, "store": str(store.path),
+                   "checkpoint": "last" if args.last else "best"}
+    print(reports.markdown({k: v for k, v in res.items() if k != "_plot"},
+                           f"PoseBERT evaluation of {args.workdir}"))
+    if args.json:
+        data = {k: v for k, v in res.items() if k != "_plot"}
+        data["goals"] = reports.goals(data)
+        Path(args.json).write_text(json.dumps(data, indent=2, default=reports._json_default) + "\n")
+        print(f"wrote {args.json}")
+    if not args.no_report:
+        md = reports.write_report(res, out_dir, title=f"PoseBERT evaluation: {cfg.name}",
+                                  force=args.force,
+                                  up_axis=(store.manifest or {}).get("up_axis", "y"))
+        print(f"report: {md}")
+    return 0
+
+
+def _safe_label(name: str) -> str:
+    import re
+    label = re.sub(r"[^A-Za-z0-9_-]", "_", name)[:32]
+    return label if label[:1].isalpha() and label not in RESERVED_LABELS else f"m_{label}"[:32]
+
+
+def _compare_spec(spec: str):
+    """'LABEL=RUN' or 'RUN' -> (label or None, run folder); the folder must exist."""
+    from pathlib import Path
+    label, sep, path = spec.partition("=")
+    if not sep:
+        label, path = None, spec
+    else:
+        check_label(label)
+    if not Path(path).is_dir():
+        raise ValueError(f"--compare {spec}: {path} is not a run folder")
+    return label, path
+
+
+def quick_tasks(model: SequenceModel, store, *, split: str = "test", train_split: str = "train",
+                log=lambda s: None) -> dict:
+    """The drop curve, future prediction and in-betweening at sizes that fit `model`'s window
+    (observed = min(15, T/2) frames, horizons that fit; in-betweening lengths with
+    10 + n + 1 <= T measured, the others reported as not measurable): a few seconds on a CPU,
+    for the demo's report (same keys as `run_tasks`)."""
+    T = model.window
+    observed = min(15, T // 2)
+    horizons = sorted({h for h in (1, 5, 10, 15, 30) if observed + h <= T} | {T - observed})
+    res = run_tasks(model, store, tasks=("drop", "future", "inbetween"), split=split,
+                    train_split=train_split, observed=observed, horizons=horizons, log=log)
+    res.pop("_plot", None)
+    return res

@@ -1,0 +1,1 @@
+"""MoCap and body-model file formats (NumPy only)."""

@@ -1,0 +1,1 @@
+"""Refining files, streaming, weight export (NumPy, ONNX, official layout)."""

@@ -1,0 +1,547 @@
+"""Refine a user's motion file with a trained model: `posebert-jax refine`.
+
+    posebert-jax refine --model RUN_DIR_OR_WEIGHTS --input clip.npz --out clip_refined.npz
+
+Inputs (the model's skeleton order):
+  .npz with `rotmats` (F, J, 3, 3) local rotations, or `poses` (F, 3J) axis-angle, optional
+  `trans` (F, 3) (passed through; missing frames interpolated), optional `mask` (F,) (1 observed,
+  0 missing); a frame holding NaN/inf is missing too. Other keys are copied unchanged.
+  Keypoint-trained models read `joints3d` (F, K, 3) (and `joints2d` (F, K, 2), normalised to
+  [-1, 1], for "keypoints3d+2d"; projected from joints3d when absent) and write `rotmats` (the
+  regressed local rotations), `joints3d` (their forward kinematics, the input's bone scale, at the
+  input's root position) and, for camera models, `transl` (camera-frame root position).
+  .bvh (BVH-trained models): the same hierarchy out, rotation channels refined.
+Output: the same keys, every frame filled, plus `mask` as given (all ones when none was given).
+
+The pipeline (`refine_rotmats`), each step measured in benchmarks/refine_robustness.py:
+1. outlier frames (a pose far from the running median of its neighbours, relative to the clip's
+   own deviation level: jitter bursts, swapped poses) are treated as missing;
+2. gaps longer than `long_gap` frames (default half the window, where windows start to hold no
+   observed frame) are pre-filled by slerp and shown to the model as observations, so windows
+   inside a long gap see a plausible motion instead of nothing;
+3. the model runs on overlapping windows (`evaluate.predict_sequence`, triangle blend);
+4. inside long gaps the output is blended towards the slerp interpolation with the distance
+   from the nearest observed frame (model near the edges, interpolation deep inside);
+5. noise fallback (`RefineOptions.noise_fallback`), by the clip's estimated noise level s
+   (`estimate_noise_level`; thresholds chosen on the LAFAN1 val split with a 2000-step model):
+   s < 0.006 rad (clean) keeps observed frames as given; around 0.01 rad observed frames get
+   SG of the input (a model trained on 0 / 0.05 rad noise is not better than SG there: its
+   visible-frame gate takes such input for clean); from 0.04 rad on, SG of the model's output
+   (the model removes most noise and outliers, SG the frame-to-frame jitter left); linear ramps
+   between. Missing frames always come from the model.
+"""
+from __future__ import annotations
+
+import dataclasses
+import io
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from posebert_jax.evaluation import baselines
+from posebert_jax.training.workdir import atomic_write
+from posebert_jax.maths.np_rotations import rotmat_to_sixd, sixd_to_rotmat, slerp_rotmat
+
+__all__ = ["RefineError", "RefineModel", "RefineOptions", "load_refine_model", "refine_rotmats",
+           "refine_file", "gap_structure", "detect_outliers",
+           "estimate_noise_level"]
+
+
+class RefineError(ValueError):
+    """A model or motion file `refine` cannot use; the message names the file and the problem."""
+
+    def __init__(self, path, problem: str):
+        super().__init__(f"{os.fspath(path)}: {problem}")
+
+
+@dataclasses.dataclass
+class RefineModel:
+    """What refine needs of a trained model.
+
+    predict(inputs (B, T, D), mask (B, T)) -> {"sixd" (B, T, J*6), "rotmats", ...}.
+    """
+    predict: Callable
+    window: int
+    representation: str
+    num_joints: int
+    input_dim: int
+    skeleton: object | None  # skeleton.Skeleton (names, parents, offsets) or None if unknown
+    source: str
+    data_cfg: object | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineOptions:
+    reject_outliers: bool = True
+    outlier_factor: float = 3.0       # outlier: deviation > factor x the clip's median deviation
+    outlier_min_rad: float = 0.15     # ... and > this mean angle (rad) over the joints
+    long_gap: int | None = None       # gaps longer than this are slerp-prefilled (None: window//2)
+    blend_start: float | None = None  # distance (frames) to the nearest observed frame where the
+    blend_end: float | None = None    # blend to slerp starts / is complete (None: T/4, T/2)
+    noise_fallback: bool = True       # combine with Savitzky-Golay by the estimated noise level:
+    keep_below: float = 0.006         #   below: observed frames kept as they are (clean input)
+    blend_below: float = 0.012        #   up to: ramp to SG(input) on observed frames
+    smooth_above: float = 0.04        #   from:  SG(model output) everywhere (ramped in between)
+    low_noise_sg_weight: float = 1.0  #   SG(input)'s share there (the rest: the model)
+    batch_size: int = 256
+
+
+# ------------------------------------------------------------------------------ model loading
+def load_refine_model(spec: str | os.PathLike) -> RefineModel:
+    """A training work dir (best checkpoint) or an exported weights file (`export.load_model`)."""
+    import functools
+    path = Path(spec)
+    if path.is_dir():
+        from posebert_jax.data.store import MotionStore
+        from posebert_jax.training.train import load_trained
+        trainer, params, cfg = load_trained(path)
+        skeleton = None
+        try:
+            skeleton = MotionStore.open(cfg.data.store).skeleton
+        except Exception:  # store moved: rotations still work, keypoints/BVH need it
+            pass
+        return RefineModel(functools.partial(trainer.predict, params), cfg.data.window,
+                           cfg.data.representation, cfg.model.num_joints, cfg.model.input_dim,
+                           skeleton, str(path), cfg.data)
+    if path.is_file():
+        return _weights_model(path)
+    raise RefineError(path, "no such work dir or weights file")
+
+
+def _weights_model(path: Path) -> RefineModel:
+    """An exported .npz / .safetensors (`export.load_export`): its window, input and skeleton."""
+    import jax
+    from flax import nnx
+
+    from posebert_jax.inference import export
+    from posebert_jax.data.pipeline import DataConfig
+    from posebert_jax.maths.skeleton import Skeleton
+    try:
+        model, config = export.load_export(path)
+    except (export.ExportError, OSError) as e:
+        raise RefineError(path, f"not a usable weights file ({e})") from None
+    graphdef, params = nnx.split(model)
+
+    @jax.jit
+    def predict(x, m):
+        out = nnx.merge(graphdef, params)(x, m)
+        return {k: v for k, v in out.items() if not k.startswith("layers")}
+
+    rep = config["input"].get("representation") or "rotations"
+    camera = config["input"].get("camera") or {}
+    data_cfg = DataConfig(representation=rep, window=int(config.get("window") or 16),
+                          **({"focal": float(camera["focal"]),
+                              "image_size": tuple(camera["image_size"])} if camera else {}))
+    skeleton = Skeleton.from_dict(config["skeleton"]) if config.get("skeleton") else None
+    return RefineModel(predict, data_cfg.window, rep, model.cfg.num_joints, model.cfg.input_dim,
+                       skeleton, str(path), data_cfg)
+
+
+# ------------------------------------------------------------------------------- pure maths
+def gap_structure(visible: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """visible (F,) bool -> (prev, next, gap_len, dist), each (F,).
+
+    prev / next: last observed frame <= t (-1 if none) / first >= t (F if none); gap_len: length
+    of the run of missing frames t lies in (0 if observed); dist: frames to the nearest observed.
+    """
+    F = len(visible)
+    t = np.arange(F)
+    prev = np.maximum.accumulate(np.where(visible, t, -1))
+    nxt = np.minimum.accumulate(np.where(visible, t, F)[::-1])[::-1]
+    gap_len = np.where(visible, 0, nxt - prev - 1)
+    dist = np.minimum(np.where(prev >= 0, t - prev, F + 1), np.where(nxt < F, nxt - t, F + 1))
+    return prev, nxt, gap_len, dist
+
+
+def _angle(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Geodesic angle (rad) between rotation stacks (..., 3, 3)."""
+    c = (np.einsum("...ij,...ij->...", A, B) - 1.0) / 2.0
+    return np.arccos(np.clip(c, -1.0, 1.0))
+
+
+def frame_deviation(rotmats: np.ndarray, visible: np.ndarray, window: int = 7) -> np.ndarray:
+    """(F,) mean over joints of the angle between each frame and the running median (in 6D,
+    over `window` frames, missing frames filled by the nearest observed one)."""
+    ref = baselines.median_filter_baseline(rotmats, visible, window=window)
+    return _angle(rotmats.astype(np.float64), ref.astype(np.float64)).mean(-1)
+
+
+def detect_outliers(rotmats: np.ndarray, visible: np.ndarray, *, factor: float = 3.0,
+                    min_rad: float = 0.15) -> np.ndarray:
+    """(F,) bool: observed frames whose deviation from the running median exceeds both `factor`
+    times the clip's median deviation and `min_rad`. Gaussian noise raises every frame's
+    deviation alike and is left to the model; isolated swapped or jittered frames stand out."""
+    if visible.sum() < 7:
+        return np.zeros(len(visible), bool)
+    dev = frame_deviation(rotmats, visible)
+    typical = np.median(dev[visible])
+    return visible & (dev > factor * typical) & (dev > min_rad)
+
+
+def estimate_noise_level(rotmats: np.ndarray, visible: np.ndarray) -> float:
+    """Estimated per-component std (rad) of axis-angle noise R exp(eps), eps ~ N(0, s^2 I), on
+    the observed frames (F, J, 3, 3).
+
+    To first order the noise moves each rotation column by R (eps x e_c), an isotropic 2-D
+    Gaussian of variance s^2 per direction; the second difference along time over runs of three
+    observed frames removes smooth motion and has 6x that variance, so |d2 column|^2 ~ 6 s^2 chi2_2
+    and s = sqrt(median / (6 * 2 ln 2)) (the median: robust to outlier frames). Smooth real motion
+    adds a small positive bias (~0.004 rad on LAFAN1 at 30 fps).
+    """
+    R = rotmats.astype(np.float64)[..., :2]                       # (F, J, 3, 2) two columns
+    v3 = visible[:-2] & visible[1:-1] & visible[2:]
+    if v3.sum() < 3:
+        return 0.0
+    d2 = (R[:-2] - 2 * R[1:-1] + R[2:])[v3]
+    sq = np.sum(d2 ** 2, axis=-2)                                  # (n, J, 2)
+    return float(np.sqrt(np.median(sq) / (6.0 * 2.0 * np.log(2.0))))
+
+
+def _timed_windows(model: RefineModel, inputs, mask, batch_size: int) -> tuple[dict, dict]:
+    """`evaluate.predict_sequence` over (F, D) inputs, plus its cost: total seconds (XLA compiles
+    each new batch shape on first use) and the warm per-frame cost (the last batch re-run once)."""
+    import jax
+    from posebert_jax.evaluation.evaluate import predict_sequence
+    calls = []
+
+    def predict(x, m):
+        calls.append((x, m))
+        return model.predict(x, m)
+
+    t0 = time.perf_counter()
+    res = predict_sequence(predict, inputs, mask, model.window, batch_size=batch_size)
+    seconds = time.perf_counter() - t0
+    x, m = calls[-1]
+    t1 = time.perf_counter()
+    jax.block_until_ready(model.predict(x, m))
+    warm = (time.perf_counter() - t1) / x.shape[0] * sum(c[0].shape[0] for c in calls)
+    F = len(inputs)
+    return res, {"model_seconds": seconds, "ms_per_frame": 1000.0 * seconds / F,
+                 "warm_ms_per_frame": 1000.0 * warm / F}
+
+
+def _lerp6(A: np.ndarray, B: np.ndarray, w) -> np.ndarray:
+    """(1 - w) A + w B in 6D, back to rotations; w scalar or broadcastable to (F, J)."""
+    w = np.asarray(w, np.float64)[..., None, None] if np.ndim(w) else float(w)
+    six = (1.0 - w) * rotmat_to_sixd(A.astype(np.float64)) + w * rotmat_to_sixd(B.astype(np.float64))
+    return sixd_to_rotmat(six).astype(np.float32)
+
+
+def _noise_fallback(out, rot, visible, noise, o: RefineOptions) -> np.ndarray:
+    """The model output combined with Savitzky-Golay by the noise level (module docstring, 5)."""
+    a_keep = np.clip((noise - o.keep_below) / (o.blend_below - o.keep_below), 0.0, 1.0)
+    a_smooth = np.clip((noise - o.blend_below) / (o.smooth_above - o.blend_below), 0.0, 1.0)
+    v = visible[:, None]
+    res = out
+    if a_smooth < 1.0:
+        given = np.where(v[..., None, None], rot, out)
+        low = _lerp6(out, baselines.savgol_baseline(rot, visible), o.low_noise_sg_weight)
+        low = np.where(v[..., None, None], low, out)
+        res = _lerp6(given, low, a_keep) if a_keep < 1.0 else low
+    if a_smooth > 0.0:
+        high = baselines.savgol_baseline(out).astype(np.float32)
+        res = _lerp6(res, high, a_smooth) if a_smooth < 1.0 else high
+    return res
+
+
+def _blend_weight(dist: np.ndarray, long: np.ndarray, start: float, end: float) -> np.ndarray:
+    """Weight of the interpolation (0..1) per frame: 0 outside long gaps, ramping from `start`
+    to `end` frames away from the nearest observed frame."""
+    ramp = np.clip((dist - start) / max(end - start, 1e-9), 0.0, 1.0)
+    return np.where(long, ramp, 0.0)
+
+
+def refine_rotmats(model: RefineModel, rotmats: np.ndarray, visible: np.ndarray,
+                   options: RefineOptions = RefineOptions()) -> tuple[np.ndarray, dict]:
+    """The refine pipeline on local rotations (see the module docstring).
+
+    rotmats (F, J, 3, 3) (values of missing frames ignored), visible (F,) bool with at least one
+    True -> (refined (F, J, 3, 3) float32, info dict: outliers, long-gap frames, noise estimate,
+    model seconds and ms per frame).
+    """
+    F, J = rotmats.shape[:2]
+    visible = np.asarray(visible, bool).copy()
+    rot = np.where(visible[:, None, None, None], rotmats, np.eye(3, dtype=np.float32)).astype(
+        np.float32)
+    outliers = np.zeros(F, bool)
+    if options.reject_outliers:
+        outliers = detect_outliers(rot, visible, factor=options.outlier_factor,
+                                   min_rad=options.outlier_min_rad)
+        visible &= ~outliers
+    T = model.window
+    long_gap = options.long_gap if options.long_gap is not None else max(T // 2, 1)
+    _, _, gap_len, dist = gap_structure(visible)
+    long = gap_len > long_gap
+    interp = baselines.fill_slerp(rot, visible)
+    seen = visible | long                 # long gaps shown to the model as their slerp
+    inputs = (rotmat_to_sixd(interp).reshape(F, J * 6) * seen[:, None]).astype(np.float32)
+    res, cost = _timed_windows(model, inputs, seen.astype(np.float32), options.batch_size)
+    out = np.asarray(res["rotmats"], np.float32)
+    noise = estimate_noise_level(rot, visible)
+    if options.noise_fallback:
+        out = _noise_fallback(out, rot, visible, noise, options)
+    start = options.blend_start if options.blend_start is not None else T / 4
+    end = options.blend_end if options.blend_end is not None else T / 2
+    w = _blend_weight(dist, long, start, end)
+    if np.any(w > 0):
+        out = slerp_rotmat(out, interp, np.broadcast_to(w[:, None], (F, J))).astype(np.float32)
+    info = {"frames": F, "observed": int(visible.sum()), "outliers": int(outliers.sum()),
+            "long_gap_frames": int(long.sum()), "noise_estimate_rad": noise,
+            "noise_fallback": bool(options.noise_fallback), **cost}
+    return out, info
+
+
+# ------------------------------------------------------------------------------ file reading
+def _frame_visibility(path, arrays: list[np.ndarray], mask, F: int) -> np.ndarray:
+    finite = np.ones(F, bool)
+    for a in arrays:
+        finite &= np.all(np.isfinite(a.reshape(F, -1)), axis=1)
+    if mask is not None:
+        m = np.asarray(mask)
+        if m.shape != (F,):
+            raise RefineError(path, f"mask must be (F,) = ({F},), got {m.shape}")
+        if m.dtype != bool and not np.all(np.isin(m[np.isfinite(m)], (0, 1))):
+            raise RefineError(path, "mask must hold only 0 and 1 (1 = observed)")
+        finite &= np.nan_to_num(m.astype(np.float64), nan=0.0) > 0.5
+    if not finite.any():
+        raise RefineError(path, f"all {F} frames are missing (mask 0 or NaN): nothing to refine")
+    return finite
+
+
+def _check_rotations(path, R: np.ndarray, visible: np.ndarray, key: str) -> None:
+    Rv = R[visible].astype(np.float64)
+    err = np.abs(np.swapaxes(Rv, -1, -2) @ Rv - np.eye(3)).max() if len(Rv) else 0.0
+    det = np.linalg.det(Rv) if len(Rv) else np.ones(1)
+    if err > 1e-2 or np.any(det < 0):
+        raise RefineError(path, f"{key} are not rotation matrices (max |R^T R - I| = {err:.3g}, "
+                                f"min det = {det.min():.3g})")
+
+
+def _interp_linear(x: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """(F, ...) with missing frames linearly interpolated per entry (held beyond the ends)."""
+    F = len(x)
+    t = np.arange(F)
+    flat = x.reshape(F, -1).astype(np.float64)
+    out = np.stack([np.interp(t, t[visible], flat[visible, k]) for k in range(flat.shape[1])], 1)
+    return out.reshape(x.shape).astype(x.dtype)
+
+
+def _open_npz(path) -> dict:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (ValueError, OSError, EOFError) as e:
+        raise RefineError(path, f"not a readable .npz motion file ({e})") from None
+
+
+def _need_skeleton(model: RefineModel, path, what: str):
+    if model.skeleton is None:
+        raise RefineError(path, f"{what} needs the model's skeleton, which {model.source} does "
+                                "not provide (its data store is gone?)")
+    return model.skeleton
+
+
+def _refine_npz_rotations(model, path, arrays, options):
+    J = model.num_joints
+    if "rotmats" in arrays:
+        key, R = "rotmats", np.asarray(arrays["rotmats"])
+        if R.ndim != 4 or R.shape[1:] != (J, 3, 3):
+            raise RefineError(path, f"rotmats must be (F, {J}, 3, 3) for this model "
+                                    f"({J} joints), got {R.shape}")
+    elif "poses" in arrays:
+        key, P = "poses", np.asarray(arrays["poses"])
+        if P.ndim != 2 or P.shape[1] != 3 * J:
+            raise RefineError(path, f"poses must be (F, {3 * J}) axis-angle for this model "
+                                    f"({J} joints), got {P.shape}")
+        R = np.full(P.shape[:1] + (J, 3, 3), np.nan)
+        ok = np.all(np.isfinite(P), axis=1)
+        R[ok] = Rotation.from_rotvec(P[ok].reshape(-1, 3)).as_matrix().reshape(-1, J, 3, 3)
+    else:
+        raise RefineError(path, f"no motion: expected 'rotmats' (F, J, 3, 3) or 'poses' (F, 3J) "
+                                f"for a rotation model, found keys {sorted(arrays)}")
+    F = len(R)
+    if F == 0:
+        raise RefineError(path, f"{key} has 0 frames")
+    extra = [np.asarray(arrays["trans"])] if "trans" in arrays else []
+    if extra and extra[0].shape != (F, 3):
+        raise RefineError(path, f"trans must be (F, 3) = ({F}, 3), got {extra[0].shape}")
+    visible = _frame_visibility(path, [R] + extra, arrays.get("mask"), F)
+    _check_rotations(path, R, visible, key)
+    refined, info = refine_rotmats(model, R.astype(np.float32), visible, options)
+    out = dict(arrays)
+    if key == "rotmats":
+        out["rotmats"] = refined.astype(R.dtype if R.dtype.kind == "f" else np.float32)
+    else:
+        rv = Rotation.from_matrix(refined.reshape(-1, 3, 3).astype(np.float64)).as_rotvec()
+        out["poses"] = rv.reshape(F, 3 * J).astype(arrays["poses"].dtype if
+                                                   arrays["poses"].dtype.kind == "f" else np.float32)
+    if extra:
+        out["trans"] = _interp_linear(extra[0], visible)
+    out["mask"] = (np.asarray(arrays["mask"]) if "mask" in arrays else np.ones(F, np.float32))
+    return out, info
+
+
+def _refine_npz_keypoints(model, path, arrays, options):
+    from posebert_jax.data import representations as rep
+    from posebert_jax.maths.np_rotations import forward_kinematics
+    skel = _need_skeleton(model, path, "a keypoint model")
+    K = skel.num_joints
+    if "joints3d" not in arrays:
+        raise RefineError(path, f"a {model.representation} model reads 'joints3d' (F, {K}, 3); "
+                                f"found keys {sorted(arrays)}")
+    P = np.asarray(arrays["joints3d"], np.float64)
+    if P.ndim != 3 or P.shape[1:] != (K, 3):
+        raise RefineError(path, f"joints3d must be (F, {K}, 3) for this model, got {P.shape}")
+    F = len(P)
+    if F == 0:
+        raise RefineError(path, "joints3d has 0 frames")
+    with_2d = model.representation == "keypoints3d+2d"
+    checked = [P]
+    if with_2d and "joints2d" in arrays:
+        P2 = np.asarray(arrays["joints2d"], np.float64)
+        if P2.shape != (F, K, 2):
+            raise RefineError(path, f"joints2d must be (F, {K}, 2), got {P2.shape}")
+        checked.append(P2)
+    visible = _frame_visibility(path, checked, arrays.get("mask"), F)
+    _, _, gap_len, _ = gap_structure(visible)
+    long = gap_len > (options.long_gap if options.long_gap is not None else model.window // 2)
+    Pf = _interp_linear(P, visible)
+    seen = visible | long
+    lengths = rep.bone_lengths(np.asarray(skel.offsets, np.float64))
+    x = rep.keypoints_to_input(Pf, skel.parents, lengths, rep.canonical_spec(skel.names))
+    if with_2d:
+        dc = model.data_cfg
+        P2 = (_interp_linear(checked[1], visible) if len(checked) > 1 else
+              rep.project_to_2d(Pf, dc.focal, dc.image_size))
+        x = np.concatenate([x, P2.reshape(F, 2 * K)], -1)
+    x = (x * seen[:, None]).astype(np.float32)
+    res, cost = _timed_windows(model, x, seen.astype(np.float32), options.batch_size)
+    R = np.asarray(res["rotmats"], np.float32)
+    # FK with the input's own bone scale, placed at the input's root position.
+    in_len = np.linalg.norm(Pf[:, 1:] - Pf[:, [max(p, 0) for p in skel.parents[1:]]], axis=-1)
+    scale = float(np.median(in_len[visible].mean(0) / np.maximum(lengths[1:], 1e-9)))
+    offsets = np.asarray(skel.offsets, np.float64) * scale
+    root = Pf[:, 0] - offsets[0]
+    joints = forward_kinematics(R, offsets.astype(np.float32), skel.parents,
+                                root.astype(np.float32))[1]
+    out = dict(arrays)
+    out["rotmats"] = R
+    out["joints3d"] = np.asarray(joints, np.float32)
+    if with_2d and "joints2d" in arrays:
+        out["joints2d"] = rep.project_to_2d(out["joints3d"], model.data_cfg.focal,
+                                            model.data_cfg.image_size).astype(np.float32)
+    if "transl_params" in res:
+        from posebert_jax.data.representations import translation_from_target
+        out["transl"] = translation_from_target(np.asarray(res["transl_params"]),
+                                                model.data_cfg.focal,
+                                                model.data_cfg.image_size).astype(np.float32)
+    out["mask"] = np.asarray(arrays["mask"]) if "mask" in arrays else np.ones(F, np.float32)
+    info = {"frames": F, "observed": int(visible.sum()), "outliers": 0,
+            "long_gap_frames": int(long.sum()), **cost}
+    return out, info
+
+
+def _refine_bvh(model, path, options) -> dict:
+    from posebert_jax.formats.bvh import load_bvh
+    from posebert_jax.formats.motion import MocapFormatError
+    if model.representation != "rotations":
+        raise RefineError(path, f"a .bvh input needs a rotation model, this one reads "
+                                f"{model.representation}")
+    try:
+        skel, motion = load_bvh(path)
+    except MocapFormatError as e:
+        raise RefineError(path, f"not a readable BVH file ({e.problem})") from None
+    ms = model.skeleton
+    if skel.num_joints != model.num_joints:
+        raise RefineError(path, f"{skel.num_joints} joints, the model expects {model.num_joints}")
+    if ms is not None and tuple(ms.names) != tuple(skel.names):
+        raise RefineError(path, "joint names/order differ from the model's skeleton "
+                                f"(file {list(skel.names)[:4]}..., model {list(ms.names)[:4]}...)")
+    R, tr = motion.rotmats, motion.root_translation
+    visible = _frame_visibility(path, [R, tr], None, len(R))
+    refined, info = refine_rotmats(model, R, visible, options)
+    return {"bvh": (refined, _interp_linear(tr, visible))}, info
+
+
+# ------------------------------------------------------------------------------ the command
+def _atomic_write(out: Path, write_fn, suffix: str) -> None:
+    """write_fn(file object) into memory (binary for .npz, text for .bvh), then one atomic write."""
+    buf = io.BytesIO() if suffix == ".npz" else io.StringIO()
+    write_fn(buf)
+    data = buf.getvalue()
+    atomic_write(out, data if isinstance(data, bytes) else data.encode())
+
+
+def refine_file(model_spec, input_path, out_path, *, force: bool = False,
+                options: RefineOptions = RefineOptions(), model: RefineModel | None = None) -> dict:
+    """Refines `input_path` into `out_path` (see the module docstring); returns the info dict.
+
+    Never writes over the input; refuses an existing output unless `force`; on any error
+    nothing is written (the output appears in one rename).
+    """
+    inp, out = Path(input_path), Path(out_path)
+    if not inp.is_file():
+        raise RefineError(inp, "no such input file")
+    if out.exists() and out.resolve() == inp.resolve():
+        raise RefineError(out, "the output would overwrite the input; choose another --out")
+    if out.exists() and not force:
+        raise RefineError(out, "exists; pass --force to overwrite it")
+    if not out.parent.is_dir():
+        raise RefineError(out, f"output folder {out.parent} does not exist")
+    suffix = inp.suffix.lower()
+    if suffix not in (".npz", ".bvh"):
+        raise RefineError(inp, "not a motion file: expected .npz or .bvh")
+    if out.suffix.lower() != suffix:
+        raise RefineError(out, f"the output must be a {suffix} like the input")
+    model = model or load_refine_model(model_spec)
+    if suffix == ".bvh":
+        from posebert_jax.formats.bvh_writer import write_bvh_like
+        res, info = _refine_bvh(model, inp, options)
+        refined, tr = res["bvh"]
+        _atomic_write(out, lambda f: write_bvh_like(inp, f, refined, tr), ".bvh")
+    else:
+        arrays = _open_npz(inp)
+        if model.representation == "rotations":
+            res, info = _refine_npz_rotations(model, inp, arrays, options)
+        else:
+            res, info = _refine_npz_keypoints(model, inp, arrays, options)
+        _atomic_write(out, lambda f: np.savez(f, **res), ".npz")
+    info["output"] = str(out)
+    return info
+
+
+def add_refine_arguments(p) -> None:
+    p.add_argument("--model", required=True, help="a training work dir (its best checkpoint) or "
+                                                  "an exported weights .npz")
+    p.add_argument("--input", required=True, help=".npz (rotmats | poses | joints3d, optional "
+                                                  "trans, mask) or .bvh")
+    p.add_argument("--out", required=True, help="output file, same format as the input")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out")
+    p.add_argument("--no-outliers", action="store_true",
+                   help="do not treat outlier frames as missing")
+    p.add_argument("--no-noise-fallback", action="store_true",
+                   help="use the model output alone (no Savitzky-Golay combination by the "
+                        "estimated noise level)")
+
+
+def run_cli(args) -> int:
+    """The body of `posebert-jax refine`: one line of summary, exit 2 with one line on bad input."""
+    import sys
+    opts = RefineOptions(reject_outliers=not args.no_outliers,
+                         noise_fallback=not args.no_noise_fallback)
+    try:
+        info = refine_file(args.model, args.input, args.out, force=args.force, options=opts)
+    except RefineError as e:
+        print(f"posebert-jax refine: error: {e}", file=sys.stderr)
+        return 2
+    noise = info.get("noise_estimate_rad")
+    print(f"refined {info['frames']} frames ({info['observed']} observed, {info['outliers']} "
+          f"outliers dropped, {info['long_gap_frames']} in long gaps"
+          + (f", noise ~{noise:.3f} rad" if noise is not None else "")
+          + f"); model {info['model_seconds']:.2f}s = {info['ms_per_frame']:.2f} ms/frame with "
+          f"XLA compilation, {info['warm_ms_per_frame']:.3f} ms/frame warm; wrote {info['output']}")
+    return 0

@@ -1,0 +1,1 @@
+"""Rotations and forward kinematics (NumPy and JAX twins), kinematic trees."""

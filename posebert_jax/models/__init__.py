@@ -1,0 +1,1 @@
+"""Flax NNX models: fast layers, PoseBERT, the bi-GRU, SMPL/MANO body models."""

@@ -1,0 +1,1 @@
+"""Studies of configurations: running, searching, aggregating."""

@@ -1,0 +1,1 @@
+"""Work dirs, checkpoints, data parallelism, the pure train step and the loop."""
