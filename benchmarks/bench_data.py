@@ -62,9 +62,10 @@ def synthetic_lafan_store(path: Path, frames: int = 10_000, seed: int = 0) -> Pa
 def bench(store, *, batch: int, window: int, batches: int, workers: int,
           representation: str) -> tuple[float, float]:
     """(windows/s in steady state, seconds to the first batch)."""
-    from posebert_jax.data.augment import AugmentConfig
-    from posebert_jax.data.pipeline import DataConfig, make_train_dataset
-    from posebert_jax.data.masking import MaskConfig
+    from posebert_jax.config.sections import AugmentConfig
+    from posebert_jax.data.pipeline import make_train_dataset
+    from posebert_jax.config.sections import DataConfig
+    from posebert_jax.config.sections import MaskConfig
 
     mask_cfg = MaskConfig(joint_perturb=True, keypoint_noise=representation != "rotations")
     aug_cfg = AugmentConfig(time_warp_prob=1.0)  # every augmentation on, time-warp every window

@@ -362,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from posebert_jax.models.body_model import BodyModelFormatError
     from posebert_jax.training.checkpoint import CheckpointError
-    from posebert_jax.config.loading import ConfigError
+    from posebert_jax.config.errors import ConfigError
     from posebert_jax.formats.motion import MocapFormatError
     from posebert_jax.data.sources.fetch import FetchError
     from posebert_jax.data.store import StoreError

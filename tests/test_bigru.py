@@ -12,7 +12,8 @@ from motion_fixtures import write_tiny_store
 
 from posebert_jax.models.bigru import BiGRU, BiGRULayer
 from posebert_jax.config.loading import apply_overrides, load_config
-from posebert_jax.models.posebert import PoseBERT, PoseBERTConfig, build_model, count_params
+from posebert_jax.models.posebert import PoseBERT, build_model, count_params
+from posebert_jax.config.sections import PoseBERTConfig
 from posebert_jax.data.store import MotionStore
 from posebert_jax.training.train import Trainer, resolve_model_config, train_and_evaluate
 

@@ -113,7 +113,8 @@ def test_a_config_field_added_after_the_checkpoint_counts_as_its_default(tmp_pat
     """A checkpoint written before a config field existed lacks that key: it had the default
     behaviour, so it stays resumable; a key it has with another value is still a mismatch."""
     from posebert_jax.training.checkpoint import _check_compatible
-    from posebert_jax.config.loading import Config, apply_overrides, to_dict
+    from posebert_jax.config.loading import apply_overrides, to_dict
+    from posebert_jax.config.sections import Config
     now = to_dict(Config())
     old = to_dict(Config())
     del old["train"]["precision"]            # written by a version without train.precision

@@ -3,8 +3,8 @@ import json
 
 import pytest
 
-from posebert_jax.config.loading import (PRESETS, Config, ConfigError, apply_overrides, from_dict,
-                                 load_config, save_config, to_dict)
+from posebert_jax.config.loading import PRESETS, ConfigError, apply_overrides, from_dict, load_config, save_config, to_dict
+from posebert_jax.config.sections import Config
 
 
 @pytest.mark.parametrize("name", PRESETS)

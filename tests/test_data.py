@@ -10,10 +10,11 @@ import pytest
 from scipy.spatial.transform import Rotation as Rot
 
 from posebert_jax.data import pipeline as D
+from posebert_jax.config.sections import DataConfig, REPRESENTATIONS
 from posebert_jax.maths import np_rotations as npr
 from posebert_jax.data import representations as rep
-from posebert_jax.data.augment import AugmentConfig
-from posebert_jax.data.masking import MaskConfig
+from posebert_jax.config.sections import AugmentConfig
+from posebert_jax.config.sections import MaskConfig
 from posebert_jax.maths.skeleton import Skeleton
 from posebert_jax.data.store import MotionStore, write_store
 
@@ -69,9 +70,9 @@ def same(a, b):
     return a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
-@pytest.mark.parametrize("representation", D.REPRESENTATIONS)
+@pytest.mark.parametrize("representation", REPRESENTATIONS)
 def test_batch_keys_shapes_dtypes(store, representation):
-    cfg = D.DataConfig(representation=representation)
+    cfg = DataConfig(representation=representation)
     b = take(D.make_train_dataset(store, "train", window=16, batch_size=4, seed=0, data_cfg=cfg), 1)[0]
     keys = set(D.BATCH_KEYS) | ({"target_transl"} if representation.endswith("+2d") else set())
     assert set(b) == keys
@@ -111,7 +112,7 @@ def test_checkpoint_restore_mid_epoch(store):
 
 def test_epochs_reshuffled_and_infinite():
     st = fake_store(lengths=(64, 32), splits=("train", "train"))
-    cfg = D.DataConfig(stride=16)  # windows: starts 0,16,32,48 and 0,16 -> 6 windows
+    cfg = DataConfig(stride=16)  # windows: starts 0,16,32,48 and 0,16 -> 6 windows
     ds = D.make_train_dataset(st, "train", window=16, batch_size=2, seed=1, data_cfg=cfg,
                               mask_cfg=CLEAN_MASK, aug_cfg=NO_AUG)
     batches = take(ds, 3 * 4)  # 4 epochs of 3 batches: infinite stream
@@ -134,7 +135,7 @@ def find_window(store, R):
 
 def test_clean_pipeline_reproduces_the_store(store):
     b = take(D.make_train_dataset(store, "train", window=16, batch_size=8, seed=0,
-                                  data_cfg=D.DataConfig(pad_short=False), mask_cfg=CLEAN_MASK,
+                                  data_cfg=DataConfig(pad_short=False), mask_cfg=CLEAN_MASK,
                                   aug_cfg=NO_AUG), 1)[0]
     for i in range(8):
         a = find_window(store, b["target_rotmats"][i])
@@ -147,7 +148,7 @@ def test_clean_pipeline_reproduces_the_store(store):
 def test_perturbations_leave_targets_untouched(store):
     mask_cfg = MaskConfig(joint_perturb=True, random_pose_fraction=0.3)
     b = take(D.make_train_dataset(store, "train", window=16, batch_size=8, seed=0,
-                                  data_cfg=D.DataConfig(pad_short=False), mask_cfg=mask_cfg,
+                                  data_cfg=DataConfig(pad_short=False), mask_cfg=mask_cfg,
                                   aug_cfg=NO_AUG), 1)[0]
     for i in range(8):  # targets are exact store windows ...
         assert find_window(store, b["target_rotmats"][i]) is not None
@@ -187,7 +188,7 @@ def test_padding_short_sequences():
     np.testing.assert_allclose(b["target_rotmats"][0, :10], st.rotmats, atol=1e-6)
     with pytest.raises(ValueError, match="no sequence of at least"):
         D.make_train_dataset(st, "train", window=16, batch_size=2, seed=0,
-                             data_cfg=D.DataConfig(pad_short=False))
+                             data_cfg=DataConfig(pad_short=False))
 
 
 def test_windows_and_sequence_selection():
@@ -207,7 +208,7 @@ def test_windows_and_sequence_selection():
         D.WindowSource(st, "train", 16, clips=("nothing",))
     # the split list and clip filters reach make_train_dataset through DataConfig
     b = take(D.make_train_dataset(st, ["test"], window=16, batch_size=2, seed=0,
-                                  data_cfg=D.DataConfig(exclude_clips=("clip0.bvh",)),
+                                  data_cfg=DataConfig(exclude_clips=("clip0.bvh",)),
                                   mask_cfg=CLEAN_MASK, aug_cfg=NO_AUG), 1)[0]
     assert all(find_window(st, r) >= 50 for r in b["target_rotmats"])  # only seq2 frames
 
@@ -249,15 +250,15 @@ def test_worker_processes_give_the_same_batches(store):
 
 
 def test_config_helpers():
-    assert D.input_dim(D.DataConfig(), num_joints=24) == 144
-    assert D.input_dim(D.DataConfig(representation="keypoints3d"), num_joints=21) == 69
-    assert D.input_dim(D.DataConfig(representation="keypoints3d+2d"), num_joints=22) == 116
-    assert D.DataConfig(representation="keypoints3d+2d").use_camera
-    assert not D.DataConfig().use_camera
+    assert D.input_dim(DataConfig(), num_joints=24) == 144
+    assert D.input_dim(DataConfig(representation="keypoints3d"), num_joints=21) == 69
+    assert D.input_dim(DataConfig(representation="keypoints3d+2d"), num_joints=22) == 116
+    assert DataConfig(representation="keypoints3d+2d").use_camera
+    assert not DataConfig().use_camera
     n = D.no_augmentation(AugmentConfig())
     assert not (n.yaw or n.mirror or n.time_warp or n.reverse or n.random_placement)
     with pytest.raises(ValueError):
-        D.DataConfig(representation="quaternions")
+        DataConfig(representation="quaternions")
 
 
 def store_time(store, r):
@@ -282,7 +283,7 @@ def test_time_warped_windows_follow_the_store_motion(store, reverse):
     aug = AugmentConfig(yaw=False, mirror=False, time_warp_prob=1.0, reverse=reverse,
                         reverse_prob=1.0)
     b = take(D.make_train_dataset(store, "train", window=16, batch_size=6, seed=2,
-                                  data_cfg=D.DataConfig(pad_short=False), mask_cfg=CLEAN_MASK,
+                                  data_cfg=DataConfig(pad_short=False), mask_cfg=CLEAN_MASK,
                                   aug_cfg=aug), 1)[0]
     speeds = []
     for R, root in zip(b["target_rotmats"], b["target_root"]):

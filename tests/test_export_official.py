@@ -10,7 +10,7 @@ from posebert_jax.inference import export as ex
 from posebert_jax.inference import numpy_forward as npf
 from posebert_jax.inference import official
 from posebert_jax.config.presets import model_preset
-from posebert_jax.models.posebert import PoseBERTConfig
+from posebert_jax.config.sections import PoseBERTConfig
 
 torch = pytest.importorskip("torch", reason="torch is the optional `official` extra")
 nn = torch.nn

@@ -4,6 +4,7 @@ import pytest
 from scipy.spatial.transform import Rotation as Rot
 
 from posebert_jax.data import masking as M
+from posebert_jax.config.sections import MaskConfig
 
 
 def runs_of_zeros(mask):
@@ -117,15 +118,15 @@ def test_keypoint_noise():
 
 def test_window_perturbation_padding_and_config():
     rng = np.random.default_rng(5)
-    cfg = M.MaskConfig(mask_lower=0.5, mask_upper=0.5, joint_perturb=True, noise_prob=1.0)
+    cfg = MaskConfig(mask_lower=0.5, mask_upper=0.5, joint_perturb=True, noise_prob=1.0)
     eps, mask = M.sample_window_perturbation(rng, 16, 5, 10, cfg)
     assert eps.shape == (16, 5, 3) and eps.dtype == mask.dtype == np.float32
     assert mask[10:].sum() == 0 and mask[:10].sum() == 5  # half of the 10 real frames, no padding
     assert np.abs(eps).max() > 0  # noise + joint perturbation are drawn
-    eps, mask = M.sample_window_perturbation(rng, 16, 5, 16, M.MaskConfig(mask=False, noise=False))
+    eps, mask = M.sample_window_perturbation(rng, 16, 5, 16, MaskConfig(mask=False, noise=False))
     assert not eps.any() and mask.sum() == 16
     with pytest.raises(ValueError):
-        M.MaskConfig(mask_lower=0.5, mask_upper=0.2)
+        MaskConfig(mask_lower=0.5, mask_upper=0.2)
 
 
 def test_noise_std_range_is_log_uniform_per_window_and_default_unchanged():
@@ -133,7 +134,7 @@ def test_noise_std_range_is_log_uniform_per_window_and_default_unchanged():
     the per-window sample std: its log spreads like a uniform's, quantiles within tolerance);
     noise_std_min = 0 keeps the fixed std and the same random stream as before the option."""
     lo, hi, T, J = 0.01, 0.1, 64, 22
-    cfg = M.MaskConfig(mask=False, noise_std=hi, noise_std_min=lo)
+    cfg = MaskConfig(mask=False, noise_std=hi, noise_std_min=lo)
     rng = np.random.default_rng(0)
     stds = np.array([M.sample_window_perturbation(rng, T, J, T, cfg)[0].std() for _ in range(400)])
     assert lo * 0.9 < stds.min() and stds.max() < hi * 1.1
@@ -141,12 +142,12 @@ def test_noise_std_range_is_log_uniform_per_window_and_default_unchanged():
     np.testing.assert_allclose(np.quantile(u, [0.1, 0.25, 0.5, 0.75, 0.9]),
                                [0.1, 0.25, 0.5, 0.75, 0.9], atol=0.06)
     # default: fixed std, and the stream equals drawing the noise directly (no extra draw)
-    fixed = M.MaskConfig(mask=False, noise_std=0.05)
+    fixed = MaskConfig(mask=False, noise_std=0.05)
     eps, _ = M.sample_window_perturbation(np.random.default_rng(3), T, J, T, fixed)
     ref = M.sample_rotation_noise(np.random.default_rng(3), (T, J), 0.05)
     np.testing.assert_array_equal(eps, ref)
     with pytest.raises(ValueError, match="noise_std_min"):
-        M.MaskConfig(noise_std=0.05, noise_std_min=0.1)
+        MaskConfig(noise_std=0.05, noise_std_min=0.1)
 
 
 def test_tail_masking_hides_the_window_end_at_its_rate_and_default_unchanged():
@@ -154,7 +155,7 @@ def test_tail_masking_hides_the_window_end_at_its_rate_and_default_unchanged():
     (cut to leave one visible frame); its length is uniform; the padding stays 0; tail_prob = 0
     draws nothing more (the default stream is unchanged)."""
     T, J, valid = 48, 3, 40
-    cfg = M.MaskConfig(noise=False, mask_upper=0.0, tail_prob=0.3, block_min=2, block_max=32)
+    cfg = MaskConfig(noise=False, mask_upper=0.0, tail_prob=0.3, block_min=2, block_max=32)
     rng = np.random.default_rng(0)
     tails = []
     for _ in range(2000):
@@ -173,12 +174,12 @@ def test_tail_masking_hides_the_window_end_at_its_rate_and_default_unchanged():
     assert all(m[0] == 1.0 and not m[3:].any() for m in short)
     assert any(m[1:3].sum() == 0 for m in short)
     # default: the same stream as the plain block mask (no extra draw)
-    plain = M.MaskConfig(noise=False)
+    plain = MaskConfig(noise=False)
     _, m0 = M.sample_window_perturbation(np.random.default_rng(5), T, J, valid, plain)
     ref = M.sample_mask(np.random.default_rng(5), valid, 0.0, 0.25, blocks=True, block_len=(2, 8))
     np.testing.assert_array_equal(m0[:valid], ref)
     with pytest.raises(ValueError, match="tail_prob"):
-        M.MaskConfig(tail_prob=1.5)
+        MaskConfig(tail_prob=1.5)
 
 
 def test_transition_masks_have_the_benchmark_shape():
@@ -186,7 +187,7 @@ def test_transition_masks_have_the_benchmark_shape():
     min..max masked ones and one visible target, nothing else (hand-checked run lengths); starts
     cover the window; short windows are cut, never left without a visible frame."""
     T, J = 48, 3
-    cfg = M.MaskConfig(noise=False, transition_prob=0.5, transition_context=10,
+    cfg = MaskConfig(noise=False, transition_prob=0.5, transition_context=10,
                        transition_min=5, transition_max=30)
     rng = np.random.default_rng(1)
     shaped, gaps, starts = 0, [], []
@@ -208,4 +209,4 @@ def test_transition_masks_have_the_benchmark_shape():
     vis = np.flatnonzero(m)    # 8 frames: a gap of 5 or 6, context cut to fill the rest
     assert m.sum() == 8 - (vis[-1] - vis[-2] - 1) and vis[-1] - vis[-2] - 1 >= 5
     with pytest.raises(ValueError, match="transition"):
-        M.MaskConfig(transition_min=0)
+        MaskConfig(transition_min=0)

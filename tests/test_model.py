@@ -10,10 +10,8 @@ from flax import nnx
 
 from posebert_jax.config.presets import model_preset as preset
 from posebert_jax.config.presets import names as preset_names
-from posebert_jax.models.posebert import (PoseBERT, PoseBERTConfig, camera_inverse, fill_linear_visible,
-                                temporal_filter, window_roughness,
-                                camera_project, count_params, fill_nearest_visible,
-                                sine_positional_encoding)
+from posebert_jax.models.posebert import PoseBERT, camera_inverse, fill_linear_visible, temporal_filter, window_roughness, camera_project, count_params, fill_nearest_visible, sine_positional_encoding
+from posebert_jax.config.sections import PoseBERTConfig
 
 B, T = 2, 8
 

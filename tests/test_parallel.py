@@ -20,7 +20,7 @@ from motion_fixtures import TINY_SKELETON, smooth_motion, write_tiny_store
 
 from posebert_jax.data import pipeline as data_lib
 from posebert_jax.training import parallel
-from posebert_jax.config.loading import ConfigError, apply_overrides, load_config
+from posebert_jax.config.errors import ConfigError, apply_overrides, load_config
 from posebert_jax.data.store import MotionStore, write_store
 from posebert_jax.training.train import Trainer, train_and_evaluate
 
@@ -138,7 +138,7 @@ CHILD = textwrap.dedent("""
         from posebert_jax.training.parallel import initialize_distributed
         assert initialize_distributed(f"localhost:{port}", 2, int(rank))
     import numpy as np
-    from posebert_jax.config.loading import ConfigError, apply_overrides, load_config
+    from posebert_jax.config.errors import ConfigError, apply_overrides, load_config
     from posebert_jax.training.train import train_and_evaluate
     assert jax.device_count() == 4, jax.devices()
     cfg = apply_overrides(load_config("tiny"), [f"data.store={store!r}", *json.loads(overrides)])

@@ -8,7 +8,8 @@ import pytest
 from flax import nnx
 
 from posebert_jax.config.presets import model_preset
-from posebert_jax.models.posebert import PoseBERT, PoseBERTConfig, build_model, channel_roughness, gate_visible
+from posebert_jax.models.posebert import PoseBERT, build_model, channel_roughness, gate_visible
+from posebert_jax.config.sections import PoseBERTConfig
 from posebert_jax.maths.np_rotations import rotmat_to_sixd, rotvec_to_rotmat
 
 B, T, J = 3, 12, 4

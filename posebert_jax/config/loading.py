@@ -22,119 +22,10 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from posebert_jax.data.augment import AugmentConfig
+from posebert_jax.config.errors import ConfigError
 from posebert_jax.config.presets import get_config as preset_config
 from posebert_jax.config.presets import names as preset_names
-from posebert_jax.data.pipeline import DataConfig
-from posebert_jax.data.masking import MaskConfig
-from posebert_jax.models.posebert import PoseBERTConfig
-
-
-class ConfigError(ValueError):
-    """A configuration, override or config file that cannot be used."""
-
-
-def _check_positive(section, *names):
-    for n in names:
-        if getattr(section, n) <= 0:
-            raise ValueError(f"{n} must be > 0, got {getattr(section, n)!r}")
-
-
-def _check_non_negative(section, *names):
-    for n in names:
-        if getattr(section, n) < 0:
-            raise ValueError(f"{n} must be >= 0, got {getattr(section, n)!r}")
-
-
-@dataclasses.dataclass(frozen=True)
-class OptimConfig:
-    lr: float = 1e-3                # Adam learning rate (the paper's)
-    b1: float = 0.9
-    b2: float = 0.999
-    weight_decay: float = 0.0       # > 0 switches Adam to AdamW
-    schedule: str = "constant"      # "constant" | "cosine" (decays to lr * final_lr_ratio)
-    warmup_steps: int = 0
-    decay_steps: int = 0            # cosine horizon; 0 = train.steps
-    final_lr_ratio: float = 0.05
-    clip_norm: float | None = None  # global-norm gradient clipping; None = off
-
-    def __post_init__(self):
-        _check_positive(self, "lr")
-        _check_non_negative(self, "warmup_steps", "decay_steps", "weight_decay")
-        if self.schedule not in ("constant", "cosine"):
-            raise ValueError(f"optim.schedule must be 'constant' or 'cosine', got {self.schedule!r}")
-        if self.clip_norm is not None and self.clip_norm <= 0:
-            raise ValueError(f"optim.clip_norm must be > 0 or None, got {self.clip_norm}")
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    steps: int = 2000
-    batch_size: int = 32
-    seed: int = 0                   # drives init, dropout and the data order
-    masked_weight: float = 1.0      # loss weight of masked frames (visible frames weigh 1)
-    translation_weight: float = 1.0
-    position_weight: float = 0.0    # > 0 adds a joint-position loss (FK, metres^2); 0 = the paper
-    log_every: int = 50
-    eval_every: int = 250           # validation every N steps (0 = never)
-    eval_split: str = "val"
-    early_stop_patience: int = 0    # stop after this many evals without improvement (0 = never)
-    time_limit_s: float = 0.0       # stop after this many seconds of training (0 = no limit)
-    num_workers: int = 0            # grain worker processes for the data pipeline
-    devices: int = 0                # data-parallel devices (0 = all of every process); see parallel.py
-    precision: str = "fp32"         # "fp32" | "bf16" (bf16 matmuls, f32 master weights) | "auto"
-                                    # (bf16 only with bf16 hardware and a probe that finds it faster)
-
-    def __post_init__(self):
-        _check_positive(self, "steps", "batch_size", "log_every")
-        if self.precision not in ("fp32", "bf16", "auto"):
-            raise ValueError(f"precision must be 'fp32', 'bf16' or 'auto', got {self.precision!r}")
-        _check_non_negative(self, "eval_every", "early_stop_patience", "time_limit_s",
-                            "num_workers", "position_weight", "translation_weight", "masked_weight",
-                            "devices")
-
-
-@dataclasses.dataclass(frozen=True)
-class CkptConfig:
-    every: int = 1000               # save every N steps (and always at the end)
-    keep: int = 3                   # keep the last k
-    keep_best: bool = True          # also keep the best by validation loss in best/
-    resume: bool = True             # continue from the latest checkpoint in the work dir
-
-    def __post_init__(self):
-        _check_positive(self, "every", "keep")
-
-
-@dataclasses.dataclass(frozen=True)
-class Config:
-    model: PoseBERTConfig = dataclasses.field(default_factory=PoseBERTConfig)  # smpl sizes
-    data: DataConfig = dataclasses.field(default_factory=DataConfig)
-    mask: MaskConfig = dataclasses.field(default_factory=MaskConfig)
-    augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
-    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
-    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
-    ckpt: CkptConfig = dataclasses.field(default_factory=CkptConfig)
-    name: str = "custom"
-
-    def __post_init__(self):
-        _check_finite(self, "")
-        m = self.model
-        if getattr(m, "pos_encoding", None) == "learned" and self.data.window > m.max_len:
-            raise ValueError(f"data.window={self.data.window} is longer than model.max_len="
-                             f"{m.max_len}, the rows of the learned positional encoding")
-
-
-def _check_finite(node, where: str) -> None:
-    """Every float of every section (tuples included) must be finite: an inf or NaN learning
-    rate, weight or probability would train on garbage without a word."""
-    if dataclasses.is_dataclass(node):
-        for f in dataclasses.fields(node):
-            _check_finite(getattr(node, f.name), f"{where}.{f.name}" if where else f.name)
-    elif isinstance(node, (tuple, list)):
-        for i, v in enumerate(node):
-            _check_finite(v, f"{where}[{i}]")
-    elif isinstance(node, float) and not math.isfinite(node):
-        raise ValueError(f"{where} must be a finite number, got {node!r}")
+from posebert_jax.config.sections import Config
 
 
 # The registry is the configs/ package (one file per preset); this is its list at import time.
@@ -313,5 +204,5 @@ def _where_in(path: Path, e: BaseException) -> str:
 
 def save_config(cfg: Config, path: str | Path) -> None:
     """Writes the resolved config as JSON, atomically (a kill leaves the old file or the new)."""
-    from posebert_jax.training.workdir import write_json
+    from posebert_jax.common.files import write_json
     write_json(path, to_dict(cfg))

@@ -42,59 +42,11 @@ from typing import Sequence
 import numpy as np
 
 from posebert_jax.maths.np_rotations import axis_angle_rotmat
-from posebert_jax.data.representations import DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE
+from posebert_jax.config.sections import AXES, AugmentConfig, DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE
 
-__all__ = ["AugmentConfig", "AXES", "mirror_pairs", "MirrorSpec", "mirror", "yaw_rotate",
+__all__ = [ "mirror_pairs", "MirrorSpec", "mirror", "yaw_rotate",
            "warp_indices", "time_reverse", "camera_rotation", "place_in_camera",
            "random_camera_placement", "rigid_transform"]
-
-AXES = {"x": 0, "y": 1, "z": 2}
-
-
-@dataclasses.dataclass(frozen=True)
-class AugmentConfig:
-    """Augmentations of the clean training windows (targets and inputs alike); each on/off.
-
-    up_axis: the store's vertical axis ("x", "y" or "z"); None takes the store manifest's
-      ``up_axis`` and else "y" (the LAFAN1 and BVH stores are Y-up, AMASS stores Z-up).
-    """
-    up_axis: str | None = None
-    yaw: bool = True                     # random rotation about the vertical axis
-    yaw_range_deg: float = 180.0         # angle ~ U[-range, range]
-    mirror: bool = True                  # left-right mirroring with probability mirror_prob
-    mirror_prob: float = 0.5
-    mirror_tolerance: float = 0.05       # max rest asymmetry / mean bone length to allow mirroring
-    time_warp: bool = True               # resample at a random speed (slerp) ...
-    time_warp_prob: float = 0.5          # ... with this probability
-    speed_min: float = 0.5               # speed ~ log-uniform in [speed_min, speed_max]
-    speed_max: float = 2.0
-    reverse: bool = True                 # play the window backwards with probability reverse_prob
-    reverse_prob: float = 0.5
-    # camera-centric variant only (DataConfig.camera): where the body is put in front of the camera
-    random_placement: bool = True        # False: fixed placement at the middle of the ranges
-    depth_min: float = 2.0               # metres, depth of the first frame's root
-    depth_max: float = 8.0
-    image_extent: float = 0.5            # first-frame root projects to U[-e, e]^2 (normalised 2D)
-    min_depth: float = 0.5               # the root never comes closer to the camera than this
-
-    def __post_init__(self):
-        if self.up_axis is not None and self.up_axis not in AXES:
-            raise ValueError(f"AugmentConfig.up_axis must be 'x', 'y', 'z' or None, got {self.up_axis!r}")
-        if not 0 < self.speed_min <= self.speed_max:
-            raise ValueError(f"AugmentConfig: need 0 < speed_min <= speed_max, got "
-                             f"{self.speed_min}, {self.speed_max}")
-        if not 0 < self.min_depth <= self.depth_min <= self.depth_max:
-            raise ValueError(f"AugmentConfig: need 0 < min_depth <= depth_min <= depth_max, got "
-                             f"{self.min_depth}, {self.depth_min}, {self.depth_max}")
-        for f in ("mirror_prob", "time_warp_prob", "reverse_prob"):
-            if not 0.0 <= getattr(self, f) <= 1.0:
-                raise ValueError(f"AugmentConfig.{f} must be in [0, 1], got {getattr(self, f)}")
-
-    @property
-    def max_speed(self) -> float:
-        """Largest speed a window can be played at (sizes the source windows)."""
-        return self.speed_max if self.time_warp else 1.0
-
 
 # ============================================================================================
 # rigid motion of the whole body

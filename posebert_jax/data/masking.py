@@ -20,77 +20,13 @@ import dataclasses
 
 import numpy as np
 
+from posebert_jax.config.sections import MaskConfig
 from posebert_jax.maths.np_rotations import rotvec_to_rotmat
 
-__all__ = ["MaskConfig", "sample_mask", "rotation_noise", "perturb_random_joints",
+__all__ = [ "sample_mask", "rotation_noise", "perturb_random_joints",
            "replace_with_other_sequence", "keypoint_noise",
            "sample_rotation_noise", "sample_joint_perturbation", "apply_rotation_noise",
            "sample_window_perturbation", "sample_transition_mask"]
-
-
-@dataclasses.dataclass(frozen=True)
-class MaskConfig:
-    """Perturbations of the model inputs; every one is on/off independently.
-
-    Defaults: the paper's best body setting (masking up to 25 % of the frames in blocks, i.e.
-    ~12.5 % on average; 0.05 rad axis-angle noise; 10 % of the frames replaced by poses of another
-    sequence of the batch); random-joint perturbation and keypoint noise off.
-    """
-    mask: bool = True
-    mask_lower: float = 0.0          # fraction of the (valid) frames masked: U[lower, upper]
-    mask_upper: float = 0.25
-    mask_blocks: bool = True         # masked frames come in contiguous blocks
-    block_min: int = 2               # block lengths drawn uniformly in [block_min, block_max]
-    block_max: int = 8
-    tail_prob: float = 0.0           # probability that a window also loses its last k frames,
-                                     # k uniform in [block_min, block_max] (at least one frame
-                                     # stays visible): a future to predict. Random blocks reach
-                                     # the window's end only by chance (1 window in ~10 for
-                                     # lafan_long), so future prediction is otherwise rare
-    transition_prob: float = 0.0     # probability that a window's mask is an in-betweening one
-                                     # instead (LAFAN1 benchmark shape): `transition_context`
-                                     # visible frames at a random start, a gap of
-                                     # transition_min..transition_max masked frames, one visible
-                                     # target frame, every other frame masked
-    transition_context: int = 10
-    transition_min: int = 5
-    transition_max: int = 30
-    noise: bool = True
-    noise_std: float = 0.05          # rad, Gaussian rotation vector per joint and frame
-    noise_prob: float = 1.0          # probability that a window gets the noise at all (else clean:
-                                     # teaches the model to leave clean visible frames alone)
-    noise_std_min: float = 0.0       # > 0: each noisy window draws its std log-uniformly in
-                                     # [noise_std_min, noise_std] (estimators' noise levels vary;
-                                     # a model trained at one level mistakes lower ones for clean)
-    random_pose: bool = True
-    random_pose_fraction: float = 0.1  # probability that a frame shows another sequence's pose
-    joint_perturb: bool = False
-    joint_perturb_fraction: float = 0.1  # probability that a (frame, joint) is perturbed
-    joint_perturb_std: float = 0.5       # rad, the perturbation of those joints
-    keypoint_noise: bool = False     # keypoint representations only
-    keypoint_noise_std: float = 0.01  # metres, Gaussian on every keypoint coordinate
-
-    def __post_init__(self):
-        if not 0.0 <= self.mask_lower <= self.mask_upper <= 1.0:
-            raise ValueError(f"MaskConfig: need 0 <= mask_lower <= mask_upper <= 1, got "
-                             f"{self.mask_lower}, {self.mask_upper}")
-        if not 1 <= self.transition_min <= self.transition_max or self.transition_context < 1:
-            raise ValueError(f"MaskConfig: need transition_context >= 1 and 1 <= transition_min "
-                             f"<= transition_max, got {self.transition_context}, "
-                             f"{self.transition_min}, {self.transition_max}")
-        if not 1 <= self.block_min <= self.block_max:
-            raise ValueError(f"MaskConfig: need 1 <= block_min <= block_max, got "
-                             f"{self.block_min}, {self.block_max}")
-        for f in ("random_pose_fraction", "joint_perturb_fraction", "noise_prob", "tail_prob",
-                  "transition_prob"):
-            if not 0.0 <= getattr(self, f) <= 1.0:
-                raise ValueError(f"MaskConfig.{f} must be in [0, 1], got {getattr(self, f)}")
-        for f in ("noise_std", "noise_std_min", "joint_perturb_std", "keypoint_noise_std"):
-            if getattr(self, f) < 0:
-                raise ValueError(f"MaskConfig.{f} must be >= 0, got {getattr(self, f)}")
-        if self.noise_std_min > self.noise_std:
-            raise ValueError(f"MaskConfig: need noise_std_min <= noise_std, got "
-                             f"{self.noise_std_min} > {self.noise_std}")
 
 
 def sample_mask(rng: np.random.Generator, T: int, lower: float = 0.0, upper: float = 0.25, *,

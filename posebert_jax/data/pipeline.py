@@ -55,58 +55,17 @@ from posebert_jax.data import augment as aug_lib
 from posebert_jax.data import masking as mask_lib
 from posebert_jax.maths import np_rotations as npr
 from posebert_jax.data import representations as rep
-from posebert_jax.data.augment import AugmentConfig, MirrorSpec
-from posebert_jax.data.masking import MaskConfig
+from posebert_jax.data.augment import MirrorSpec
+from posebert_jax.config.sections import AXES, AugmentConfig, DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE, DataConfig, REPRESENTATIONS
+from posebert_jax.config.sections import MaskConfig
 
-__all__ = ["DataConfig", "WindowSource", "WindowTransform", "BatchTransform", "InputEncoder",
+__all__ = [ "WindowSource", "WindowTransform", "BatchTransform", "InputEncoder",
            "make_train_dataset", "input_dim", "no_augmentation",
            "window_starts", "mean_pose_from_store", "BATCH_KEYS", "REPRESENTATIONS"]
 
 log = logging.getLogger(__name__)
 
-REPRESENTATIONS = ("rotations", "keypoints3d", "keypoints3d+2d")
 BATCH_KEYS = ("inputs", "mask", "valid", "target_rotmats", "target_root")  # + target_transl
-
-
-@dataclasses.dataclass(frozen=True)
-class DataConfig:
-    """Where the windows come from and what the model sees.
-
-    store: path of a prepared store folder. train_split: a split name or a tuple of names.
-    clips / exclude_clips: fnmatch patterns on a sequence's source clip (``SequenceInfo.clip``) or
-    its name; ``exclude_clips=("test2.bvh",)`` trains without any of test2.bvh, ``clips`` keeps
-    only matching sequences (None = all).
-    camera: the camera-centric variant (windows placed in front of a camera, ``target_transl`` in
-    the batch); None = on exactly for representation "keypoints3d+2d".
-    """
-    store: str = ""
-    train_split: str | tuple[str, ...] = "train"
-    window: int = 16
-    representation: Literal["rotations", "keypoints3d", "keypoints3d+2d"] = "rotations"
-    stride: int = 1                       # window start stride within a sequence
-    frame_step: int = 1                   # the model sees every k-th frame: store fps / k (the
-                                          # paper's fps ablation; evaluation runs the k phases)
-    pad_short: bool = True                # sequences shorter than window: pad (True) or skip
-    clips: tuple[str, ...] | None = None
-    exclude_clips: tuple[str, ...] = ()
-    camera: bool | None = None
-    focal: float = rep.DEFAULT_FOCAL
-    image_size: tuple[int, int] = rep.DEFAULT_IMAGE_SIZE
-    read_threads: int = 2                 # grain threads computing batches in each process
-                                          # (0: in the calling thread, no background work)
-    prefetch_batches: int = 4             # batches buffered ahead (per process; 0 = none)
-
-    def __post_init__(self):
-        if self.representation not in REPRESENTATIONS:
-            raise ValueError(f"DataConfig.representation must be one of {REPRESENTATIONS}, got "
-                             f"{self.representation!r}")
-        if self.window < 1 or self.stride < 1 or self.frame_step < 1:
-            raise ValueError(f"DataConfig: window, stride and frame_step must be >= 1, got "
-                             f"{self.window}, {self.stride}, {self.frame_step}")
-
-    @property
-    def use_camera(self) -> bool:
-        return self.representation.endswith("+2d") if self.camera is None else bool(self.camera)
 
 
 def input_dim(data_cfg: DataConfig, *, num_joints: int) -> int:
@@ -325,8 +284,8 @@ class InputEncoder:
     ``keypoint_noise`` (metres) is added to the FK positions before encoding.
     """
 
-    def __init__(self, representation: str, skeleton, *, focal: float = rep.DEFAULT_FOCAL,
-                 image_size=rep.DEFAULT_IMAGE_SIZE, canonical: rep.CanonicalSpec | None = None):
+    def __init__(self, representation: str, skeleton, *, focal: float = DEFAULT_FOCAL,
+                 image_size=DEFAULT_IMAGE_SIZE, canonical: rep.CanonicalSpec | None = None):
         if representation not in REPRESENTATIONS:
             raise ValueError(f"InputEncoder: unknown representation {representation!r}")
         self.representation = representation
@@ -430,7 +389,7 @@ def _up_axis(store, aug_cfg: AugmentConfig) -> str:
     if aug_cfg.up_axis is not None:
         return aug_cfg.up_axis
     up = store.manifest.get("up_axis", "y")
-    if up not in aug_lib.AXES:
+    if up not in AXES:
         raise ValueError(f"{store.path}: manifest up_axis {up!r} is not 'x', 'y' or 'z'")
     return up
 

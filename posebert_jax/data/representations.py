@@ -34,6 +34,7 @@ from typing import Sequence
 
 import numpy as np
 
+from posebert_jax.config.sections import DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE
 from posebert_jax.maths.np_rotations import rotmat_to_sixd, sixd_to_rotmat
 
 __all__ = [
@@ -45,8 +46,6 @@ __all__ = [
     "DEFAULT_FOCAL", "DEFAULT_IMAGE_SIZE",
 ]
 
-DEFAULT_FOCAL = 1500.0
-DEFAULT_IMAGE_SIZE = (1024, 1024)  # (W, H) pixels
 _EPS = 1e-8
 
 

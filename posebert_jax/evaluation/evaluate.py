@@ -194,7 +194,8 @@ class SequenceModel:
         """World (N, J, 3, 3), (N, 3) -> the model's frame (the camera frame if camera)."""
         if not self.camera:
             return rotmats, root
-        from posebert_jax.data.augment import AugmentConfig, random_camera_placement
+        from posebert_jax.data.augment import random_camera_placement
+        from posebert_jax.config.sections import AugmentConfig
         from posebert_jax.data.pipeline import no_augmentation
         enc = self.encoder
         return random_camera_placement(None, rotmats, root, np.asarray(self.root_offset),

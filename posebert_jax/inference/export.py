@@ -137,7 +137,7 @@ def check_export(arrays: dict, config: dict, *, where: str = "weights"):
     config needs present with its shape, no extra array, floating and finite values, the
     constants equal to the config's (mean_pose / mean_transl), the skeleton's joint count.
     """
-    from posebert_jax.models.posebert import PoseBERTConfig
+    from posebert_jax.config.sections import PoseBERTConfig
     if not isinstance(config, dict) or config.get("format") != FORMAT:
         raise ExportError(f"{where}: not a posebert-jax weights file (config_json format "
                           f"{config.get('format') if isinstance(config, dict) else None!r}, "

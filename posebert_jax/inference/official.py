@@ -116,7 +116,7 @@ def from_official_state(sd: dict, *, heads: int = 8, dropout: float = 0.1,
     3*H*Dh rows (the state dict does not record it). The regressor is shared when every layer's
     copy is equal. Any missing, extra or mis-shaped key is an ExportError naming it.
     """
-    from posebert_jax.models.posebert import PoseBERTConfig
+    from posebert_jax.config.sections import PoseBERTConfig
     D, in_dim = _shape(sd, "emb.weight", where)
     layers = sorted({int(m.group(1)) for k in sd for m in [re.match(r"decoder\.layers\.(\d+)\.", k)]
                      if m})

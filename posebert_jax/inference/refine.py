@@ -43,7 +43,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from posebert_jax.evaluation import baselines
-from posebert_jax.training.workdir import atomic_write
+from posebert_jax.common.files import atomic_write
 from posebert_jax.maths.np_rotations import rotmat_to_sixd, sixd_to_rotmat, slerp_rotmat
 
 __all__ = ["RefineError", "RefineModel", "RefineOptions", "load_refine_model", "refine_rotmats",
@@ -118,7 +118,7 @@ def _weights_model(path: Path) -> RefineModel:
     from flax import nnx
 
     from posebert_jax.inference import export
-    from posebert_jax.data.pipeline import DataConfig
+    from posebert_jax.config.sections import DataConfig
     from posebert_jax.maths.skeleton import Skeleton
     try:
         model, config = export.load_export(path)

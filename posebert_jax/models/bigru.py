@@ -26,9 +26,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from posebert_jax.models.posebert import (FeedForward, PoseBERT, PoseBERTConfig, _dropout, _Keys, _linear,
-                                _norm, gate_visible, init_pose_heads, pose_outputs,
-                                translation_start, window_roughness)
+from posebert_jax.models.posebert import FeedForward, PoseBERT, _dropout, _Keys, _linear, _norm, gate_visible, init_pose_heads, pose_outputs, translation_start, window_roughness
+from posebert_jax.config.sections import PoseBERTConfig
 
 __all__ = ["BiGRU", "BiGRULayer"]
 

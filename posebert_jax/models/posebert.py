@@ -74,21 +74,15 @@ import numpy as np
 from flax import nnx
 
 from posebert_jax.models import layers as _layers
-from posebert_jax.data.representations import DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE
+from posebert_jax.config.sections import DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE, PoseBERTConfig
 from posebert_jax.maths.rotations import sixd_to_rotmat
 
-__all__ = [
-    "PoseBERTConfig", "PoseBERT", "build_model", "count_params",
+__all__ = [ "PoseBERT", "build_model", "count_params",
     "camera_inverse", "camera_project", "fill_nearest_visible", "extrapolate_ends", "identity_sixd",
     "sine_positional_encoding",
 ]
 
 _FILE = "posebert_jax/models/posebert.py"
-_POS_ENCODINGS = ("learned", "sine", "none")
-_INIT_FROM = ("mean", "input")
-_INIT_FILLS = ("nearest", "linear")
-_DTYPES = ("float32", "bfloat16", "float16")
-_ARCHS = ("posebert", "bigru")
 # PyTorch's nn.LayerNorm default, so imported official weights behave identically.
 _LN_EPS = 1e-5
 
@@ -96,171 +90,6 @@ _LN_EPS = 1e-5
 def identity_sixd(num_joints: int) -> np.ndarray:
     """(num_joints * 6,) 6D of the identity rotation per joint, layout R[:, :2].reshape(6)."""
     return np.tile(np.array([1.0, 0.0, 0.0, 1.0, 0.0, 0.0], np.float32), num_joints)
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
-
-
-@dataclasses.dataclass(frozen=True)
-class PoseBERTConfig:
-    """Hyper-parameters of one PoseBERT. Frozen and hashable (it is static model structure).
-
-    input_dim: per-frame input size (6*J for rotations, 3K+6 for keypoints, +2K with 2D).
-    num_joints: J, output joints; the model outputs J*6 (6D) and (J, 3, 3) rotations.
-        (Defaults 144 / 24 = SMPL, so PoseBERTConfig() is the `smpl` preset; the train code
-        replaces both with the data's sizes.)
-    dim, depth, num_heads, head_dim, mlp_dim: D, L, heads, per-head size, feed-forward hidden
-        (also the regressor's hidden size, as in the official code).
-    dropout: rate for every dropout site (attention output, feed-forward, regressor hidden).
-    max_len: rows of the learned PE table (sequence length T must be <= max_len).
-    pos_encoding: "learned" (paper), "sine" (fixed sinusoids) or "none" (the paper's ablation).
-    share_regressor: one regressor for all layers (paper) or one per layer.
-    regressor_iters: regressor applications after each layer (paper: 1).
-    regressor_at_end: ablation -- transformer first, then `regressor_iters` iterations at the end.
-    init_from: "mean" (paper: start from the mean pose) or "input" (start from the input's own
-        6D, inputs[..., :J*6], masked frames filled as `init_fill` says; requires a
-        rotation input whose first J*6 entries are the same joints' 6D).
-    init_fill: with init_from="input", how masked frames get their starting pose: "nearest"
-        visible frame, or "linear" interpolation of the 6D between the previous and next
-        visible frames (the nearest one beyond the ends).
-    extrapolate: (init_from="input") damping lam in [0, 1) of a velocity extrapolation of the
-        starting pose beyond the last (and before the first) visible frame: the frame s steps
-        past the end e gets y[e] + lam (1 - lam^s) / (1 - lam) (y[e] - y[e -/+ 1]), after the
-        fill and the start filter, so a missing future starts moving the way the motion went
-        (damped: it stops after ~1 / (1 - lam) frames' worth of the last step) instead of
-        freezing; 0 = off (the end frame held). 0.8 scored 62.7 mm against 73.0 for constant
-        velocity and 85.6 for the held frame at 5 frames ahead on clean LAFAN1 test windows.
-    start_filter: K > 0 (odd) adds a learnable temporal filter of K taps over the (filled)
-        starting pose, weights = softmax of K learned logits shared by all channels, initialised
-        to ~the identity (centre weight ~0.96). It gives the model a direct, cheap path to linear
-        smoothing, which minutes of MoCap do not teach the attention layers quickly; 0 = off.
-    start_filter_gate: blend the filtered and unfiltered start per window with a learned gate
-        g = sigmoid(a * log(mean squared second difference of the start) + b), so the model
-        can smooth noisy windows and leave clean ones alone (a = 0, b = -2 at init).
-    noise_conditioning: add a learned embedding of the window's roughness (the same statistic,
-        over runs of three visible frames) to every token, so the blocks and regressors know
-        whether the visible frames are noisy or clean (cf. noise-level maps in image denoisers).
-    visible_gate: (init_from="input") let clean visible frames pass through: every visible frame's
-        output (and every `layers` entry) becomes input + g * (output - input), masked frames
-        untouched, with one gate per window g = sigmoid(s * (r - c)), r = `channel_roughness` of
-        the visible input (mean over channels of the log mean squared second difference, which
-        separates fast clean motion from noise better than the mean over channels), learned
-        (s, c) = (2, -7) at init (g < 0.1 for clean LAFAN1 windows, > 0.95 at 0.05 rad noise);
-        g = 1 where the window has no run of three visible frames (no evidence either way). With
-        g = 0 a visible frame's output is its input exactly; the model need not spend steps
-        learning the identity on clean frames (the fill task).
-    predict_translation: also regress (x2d, y2d, nearness) of the root, own regressor.
-    mean_pose: (J*6,) 6D starting pose; None -> identity rotation per joint.
-    mean_transl: (3,) starting (x2d, y2d, nearness); None -> zeros (image centre, z = 1).
-    dtype: compute dtype of the Linear/LayerNorm layers ("bfloat16" for mixed precision);
-        parameters, the pose estimate and the outputs stay float32.
-    arch: "posebert" (the transformer) or "bigru" (the paper's bidirectional-GRU baseline,
-        `bigru.BiGRU`, same contract and fields); `build_model` picks the class.
-    """
-
-    input_dim: int = 24 * 6
-    num_joints: int = 24
-    dim: int = 512
-    depth: int = 4
-    num_heads: int = 8
-    head_dim: int = 64
-    mlp_dim: int = 512
-    dropout: float = 0.1
-    max_len: int = 1024
-    pos_encoding: str = "learned"
-    share_regressor: bool = True
-    regressor_iters: int = 1
-    regressor_at_end: bool = False
-    init_from: str = "mean"
-    init_fill: str = "nearest"
-    extrapolate: float = 0.0
-    start_filter: int = 0
-    start_filter_gate: bool = False
-    noise_conditioning: bool = False
-    visible_gate: bool = False
-    predict_translation: bool = False
-    mean_pose: tuple[float, ...] | None = None
-    mean_transl: tuple[float, ...] | None = None
-    dtype: str = "float32"
-    arch: str = "posebert"
-
-    def __post_init__(self):
-        def bad(msg):
-            raise ValueError(f"{_FILE}: PoseBERTConfig: {msg}")
-
-        for name in ("input_dim", "num_joints", "dim", "depth", "num_heads", "head_dim",
-                     "mlp_dim", "max_len", "regressor_iters"):
-            v = getattr(self, name)
-            if not _is_int(v) or v < 1:
-                bad(f"{name} must be a positive integer, got {v!r}")
-        for name in ("share_regressor", "regressor_at_end", "predict_translation"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                bad(f"{name} must be a bool, got {getattr(self, name)!r}")
-        if not isinstance(self.dropout, (int, float)) or not 0.0 <= float(self.dropout) < 1.0:
-            bad(f"dropout must be in [0, 1), got {self.dropout!r}")
-        if self.pos_encoding not in _POS_ENCODINGS:
-            bad(f"pos_encoding must be one of {_POS_ENCODINGS}, got {self.pos_encoding!r}")
-        if self.pos_encoding == "sine" and self.dim % 2:
-            bad(f"pos_encoding='sine' needs an even dim, got {self.dim}")
-        if self.init_from not in _INIT_FROM:
-            bad(f"init_from must be one of {_INIT_FROM}, got {self.init_from!r}")
-        if self.init_fill not in _INIT_FILLS:
-            bad(f"init_fill must be one of {_INIT_FILLS}, got {self.init_fill!r}")
-        if not _is_int(self.start_filter) or self.start_filter < 0 or (
-                self.start_filter and self.start_filter % 2 == 0):
-            bad(f"start_filter must be 0 or an odd number of taps, got {self.start_filter!r}")
-        if not isinstance(self.extrapolate, (int, float)) or not 0.0 <= float(self.extrapolate) < 1.0:
-            bad(f"extrapolate must be a damping in [0, 1), got {self.extrapolate!r}")
-        if self.extrapolate and self.init_from != "input":
-            bad(f"extrapolate moves the input's end frames: it needs init_from='input', got "
-                f"{self.init_from!r}")
-        if self.visible_gate and self.init_from != "input":
-            bad(f"visible_gate passes visible frames' inputs through: it needs init_from='input', "
-                f"got {self.init_from!r}")
-        if self.init_from == "input" and self.input_dim < 6 * self.num_joints:
-            bad(f"init_from='input' starts from inputs[..., :6*num_joints] (a rotation input), "
-                f"but input_dim={self.input_dim} < 6*num_joints={6 * self.num_joints}")
-        if self.dtype not in _DTYPES:
-            bad(f"dtype must be one of {_DTYPES}, got {self.dtype!r}")
-        if self.arch not in _ARCHS:
-            bad(f"arch must be one of {_ARCHS}, got {self.arch!r}")
-        # JSON round trips give lists; store tuples of floats so the config stays hashable.
-        for name, size in (("mean_pose", 6 * self.num_joints), ("mean_transl", 3)):
-            v = getattr(self, name)
-            if v is None:
-                continue
-            try:
-                arr = np.asarray(v, dtype=np.float64).reshape(-1)
-            except (TypeError, ValueError):
-                bad(f"{name} must be a sequence of numbers, got {type(v).__name__}")
-            if arr.size != size:
-                bad(f"{name} must have {size} entries, got {arr.size}")
-            if not np.all(np.isfinite(arr)):
-                bad(f"{name} has non-finite entries")
-            object.__setattr__(self, name, tuple(float(a) for a in arr))
-
-    @property
-    def output_dim(self) -> int:
-        """J * 6: the regressed 6D vector per frame."""
-        return 6 * self.num_joints
-
-    @property
-    def num_regressors(self) -> int:
-        """Distinct regressor modules (per output branch)."""
-        return 1 if (self.share_regressor or self.regressor_at_end) else self.depth
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "PoseBERTConfig":
-        """Inverse of to_dict; unknown keys are an error (a typo must not pass silently)."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"{_FILE}: PoseBERTConfig: unknown keys {unknown}")
-        return cls(**dict(d))
 
 
 # ----------------------------------------------------------------------------------------------

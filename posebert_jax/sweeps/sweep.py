@@ -44,7 +44,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable
 
-from posebert_jax.training.workdir import atomic_write
+from posebert_jax.common.files import atomic_write
 
 RESULT_FILE = "sweep_result.json"
 LOG_FILE = "sweep.log"

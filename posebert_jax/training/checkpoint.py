@@ -36,7 +36,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from posebert_jax.training import parallel
-from posebert_jax.training.workdir import fsync_dir, read_json, write_json
+from posebert_jax.common.files import fsync_dir, read_json, write_json
 
 log = logging.getLogger(__name__)
 
@@ -298,7 +298,8 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 def _config_defaults() -> dict:
     """Flattened defaults of every config field: the value a key had before it existed."""
-    from posebert_jax.config.loading import Config, to_dict
+    from posebert_jax.config.loading import to_dict
+    from posebert_jax.config.sections import Config
     return _flatten(to_dict(Config()))
 
 

@@ -44,7 +44,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from posebert_jax.config.loading import Config, save_config, to_dict
+from posebert_jax.config.loading import save_config, to_dict
+from posebert_jax.config.sections import Config
 
 log = logging.getLogger(__name__)
 

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 
-from posebert_jax.config.loading import ConfigError
+from posebert_jax.config.errors import ConfigError
 
 log = logging.getLogger(__name__)
 

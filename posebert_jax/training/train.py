@@ -32,9 +32,11 @@ from tqdm.auto import tqdm
 from posebert_jax.data import pipeline as data_lib
 from posebert_jax.training import parallel
 from posebert_jax.training.checkpoint import CheckpointError, RunCheckpointer, verify
-from posebert_jax.config.loading import Config, save_config, to_dict
+from posebert_jax.config.loading import save_config, to_dict
+from posebert_jax.config.sections import Config
 from posebert_jax.maths.kinematics import positions_root_at_origin
-from posebert_jax.models.posebert import PoseBERT, PoseBERTConfig, build_model
+from posebert_jax.models.posebert import PoseBERT, build_model
+from posebert_jax.config.sections import PoseBERTConfig
 from posebert_jax.data.store import MotionStore
 from posebert_jax.training.workdir import METRICS_NAME, MetricsLog, WorkdirLock, read_metrics, truncate_metrics
 

@@ -19,6 +19,8 @@ import socket
 import sys
 from pathlib import Path
 
+from posebert_jax.common.files import atomic_write, fsync_dir, read_json, write_json  # noqa: F401 (re-used here)
+
 log = logging.getLogger(__name__)
 
 LOCK_NAME = "train.lock"
@@ -27,43 +29,6 @@ METRICS_NAME = "metrics.jsonl"
 
 class WorkdirBusy(RuntimeError):
     """Another live process holds the work dir's lock."""
-
-
-def fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write(path: str | Path, data: bytes) -> None:
-    """Writes `data` to `path` so that a reader or a kill sees the old file or the new one."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # ours, never published
-        raise
-    fsync_dir(path.parent)
-
-
-def write_json(path: str | Path, obj) -> None:
-    atomic_write(path, (json.dumps(obj, indent=2) + "\n").encode())
-
-
-def read_json(path: str | Path):
-    """json.load whose errors name the file (a ValueError subclass, like JSONDecodeError)."""
-    path = Path(path)
-    try:
-        return json.loads(path.read_bytes())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from e
 
 
 # --------------------------------------------------------------------------------------- lock

@@ -25,7 +25,7 @@ def names() -> tuple[str, ...]:
 def get_config(name: str):
     """The `Config` of preset `name` (a `ConfigError` lists the known ones)."""
     if name not in names():
-        from posebert_jax.config.loading import ConfigError
+        from posebert_jax.config.errors import ConfigError
         raise ConfigError(f"unknown preset {name!r}; known presets: {', '.join(names())}")
     return importlib.import_module(f"{__name__}.{name}").get_config()
 

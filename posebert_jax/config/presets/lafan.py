@@ -21,11 +21,11 @@ model first beats Savitzky-Golay and the input on both tasks at step 3,500 (deno
 without). Its cost: the fill task's missing frames, 28-30 mm against 26-28 without at the same
 steps (slerp 26.0), so slerp interpolation still fills best overall.
 """
-from posebert_jax.data.augment import AugmentConfig
-from posebert_jax.config.loading import CkptConfig, Config, OptimConfig, TrainConfig
-from posebert_jax.data.pipeline import DataConfig
-from posebert_jax.data.masking import MaskConfig
-from posebert_jax.models.posebert import PoseBERTConfig
+from posebert_jax.config.sections import AugmentConfig
+from posebert_jax.config.sections import CkptConfig, Config, OptimConfig, TrainConfig
+from posebert_jax.config.sections import DataConfig
+from posebert_jax.config.sections import MaskConfig
+from posebert_jax.config.sections import PoseBERTConfig
 from posebert_jax.common.paths import default_data_dir
 
 

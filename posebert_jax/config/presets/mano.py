@@ -3,11 +3,11 @@ T=76, noise on joints and 25% random poses, as in the paper's hand model.
 
     posebert-jax train --config mano --workdir runs/mano --set data.store=PATH_TO_HAND_STORE
 """
-from posebert_jax.data.augment import AugmentConfig
-from posebert_jax.config.loading import CkptConfig, Config, OptimConfig, TrainConfig
-from posebert_jax.data.pipeline import DataConfig
-from posebert_jax.data.masking import MaskConfig
-from posebert_jax.models.posebert import PoseBERTConfig
+from posebert_jax.config.sections import AugmentConfig
+from posebert_jax.config.sections import CkptConfig, Config, OptimConfig, TrainConfig
+from posebert_jax.config.sections import DataConfig
+from posebert_jax.config.sections import MaskConfig
+from posebert_jax.config.sections import PoseBERTConfig
 from posebert_jax.common.paths import default_data_dir
 
 

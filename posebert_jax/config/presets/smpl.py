@@ -5,11 +5,11 @@
 
 Mask 0-25% in blocks + 0.05 rad axis-angle noise (the paper's best body setting), Adam 1e-3.
 """
-from posebert_jax.data.augment import AugmentConfig
-from posebert_jax.config.loading import CkptConfig, Config, OptimConfig, TrainConfig
-from posebert_jax.data.pipeline import DataConfig
-from posebert_jax.data.masking import MaskConfig
-from posebert_jax.models.posebert import PoseBERTConfig
+from posebert_jax.config.sections import AugmentConfig
+from posebert_jax.config.sections import CkptConfig, Config, OptimConfig, TrainConfig
+from posebert_jax.config.sections import DataConfig
+from posebert_jax.config.sections import MaskConfig
+from posebert_jax.config.sections import PoseBERTConfig
 from posebert_jax.common.paths import default_data_dir
 
 

@@ -2,11 +2,11 @@
 
     posebert-jax train --config tiny --workdir /tmp/tiny --set data.store=PATH
 """
-from posebert_jax.data.augment import AugmentConfig
-from posebert_jax.config.loading import CkptConfig, Config, OptimConfig, TrainConfig
-from posebert_jax.data.pipeline import DataConfig
-from posebert_jax.data.masking import MaskConfig
-from posebert_jax.models.posebert import PoseBERTConfig
+from posebert_jax.config.sections import AugmentConfig
+from posebert_jax.config.sections import CkptConfig, Config, OptimConfig, TrainConfig
+from posebert_jax.config.sections import DataConfig
+from posebert_jax.config.sections import MaskConfig
+from posebert_jax.config.sections import PoseBERTConfig
 
 
 def get_config() -> Config:
