@@ -341,7 +341,7 @@ def test_a_point_finished_under_another_recipe_is_reported_stale_not_skipped(sto
 
     from posebert_jax.config.loading import save_config
     from posebert_jax.data.store import MotionStore
-    from posebert_jax.training.train import resolve_model_config
+    from posebert_jax.data.derived import resolve_model_config
     point = {"model.depth": 1}
     study = sweep.load_study(_write_study(tmp_path / "s.py", store_path, [point]))
     out = tmp_path / "out"

@@ -311,7 +311,7 @@ def stale_reason(study: Study, point: dict, workdir: Path, extra: list[str] = ()
     from posebert_jax.training.checkpoint import config_differences
     from posebert_jax.config.loading import apply_overrides, load_config, to_dict
     from posebert_jax.data.store import MotionStore
-    from posebert_jax.training.train import resolve_model_config
+    from posebert_jax.data.derived import resolve_model_config
     cfg = apply_overrides(load_config(study.base), point_overrides(study, point, extra))
     try:  # the saved config holds the model sizes resolved from the store, as training does
         store = MotionStore.open(cfg.data.store)

@@ -151,17 +151,6 @@ def resolve_precision(precision: str, model_cfg: PoseBERTConfig, tokens: int) ->
     return model_cfg
 
 
-# ------------------------------------------------------------------------------ model setup
-def resolve_model_config(cfg: Config, store: MotionStore) -> PoseBERTConfig:
-    """Fills the data-dependent model fields: input/output sizes and the mean pose."""
-    J = store.skeleton.num_joints
-    input_dim = data_lib.input_dim(cfg.data, num_joints=J)
-    m = dataclasses.replace(cfg.model, input_dim=input_dim, num_joints=J)
-    if m.mean_pose is None:  # the start (init_from="mean") or the no-visible-frame fallback
-        m = dataclasses.replace(m, mean_pose=data_lib.mean_pose_from_store(store, cfg.data))
-    return m
-
-
 # ---------------------------------------------------------------------------------- trainer
 @dataclasses.dataclass
 class TrainState:
