@@ -78,7 +78,8 @@ def dispatch_overhead_ms(reps: int = 50) -> tuple[float, float]:
     from posebert_jax.data import pipeline as data_lib
     from posebert_jax.config.loading import load_config
     from posebert_jax.data.store import MotionStore
-    from posebert_jax.training.train import Trainer, _to_device, resolve_model_config
+    from posebert_jax.training.train import Trainer, _to_device
+    from posebert_jax.data.derived import resolve_model_config
     cfg = load_config("lafan")
     store = MotionStore.open(cfg.data.store)
     mc = resolve_model_config(cfg, store)

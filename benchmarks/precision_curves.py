@@ -24,7 +24,8 @@ from posebert_jax.bench import train_step as bench
 from posebert_jax.config.loading import apply_overrides, load_config
 from posebert_jax.data.pipeline import make_train_dataset
 from posebert_jax.data.store import MotionStore
-from posebert_jax.training.train import Trainer, resolve_model_config
+from posebert_jax.training.train import Trainer
+from posebert_jax.data.derived import resolve_model_config
 
 
 def curve(cfg, store, steps: int, dropout_seed: int) -> tuple[np.ndarray, float]:

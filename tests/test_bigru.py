@@ -15,7 +15,8 @@ from posebert_jax.config.loading import apply_overrides, load_config
 from posebert_jax.models.posebert import PoseBERT, build_model, count_params
 from posebert_jax.config.sections import PoseBERTConfig
 from posebert_jax.data.store import MotionStore
-from posebert_jax.training.train import Trainer, resolve_model_config, train_and_evaluate
+from posebert_jax.training.train import Trainer, train_and_evaluate
+from posebert_jax.data.derived import resolve_model_config
 
 
 def _sig(x):

@@ -55,7 +55,8 @@ def test_chained_and_one_vmap_programs_take_the_lone_steps(store_path):
 
     from posebert_jax.data import pipeline as data_lib
     from posebert_jax.data.store import MotionStore
-    from posebert_jax.training.train import Trainer, _to_device, resolve_model_config
+    from posebert_jax.training.train import Trainer, _to_device
+    from posebert_jax.data.derived import resolve_model_config
     store = MotionStore.open(store_path)
     cfgs = [_cfg(store_path, m) for m in MEMBERS]
     mc = resolve_model_config(cfgs[0], store)

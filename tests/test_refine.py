@@ -291,7 +291,8 @@ def test_keypoint_models_refine_joints3d(tmp_path, representation):
     from posebert_jax.maths.np_rotations import forward_kinematics
     from posebert_jax.maths.skeleton import Skeleton
     from posebert_jax.data.store import MotionStore, write_store
-    from posebert_jax.training.train import Trainer, resolve_model_config
+    from posebert_jax.training.train import Trainer
+    from posebert_jax.data.derived import resolve_model_config
     arms = Skeleton(("Hips", "Spine", "LeftArm", "RightArm"), (-1, 0, 1, 1),
                     np.array([[0, 1.0, 0], [0, 0.4, 0], [0.2, 0.1, 0], [-0.2, 0.1, 0]]))
     R, root = _motion(60)

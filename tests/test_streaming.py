@@ -96,7 +96,8 @@ def test_from_trainer_matches_trainer_predict(tmp_path):
 
     from posebert_jax.config.loading import apply_overrides, load_config
     from posebert_jax.data.store import MotionStore
-    from posebert_jax.training.train import Trainer, resolve_model_config
+    from posebert_jax.training.train import Trainer
+    from posebert_jax.data.derived import resolve_model_config
     store_path = write_tiny_store(tmp_path / "tiny")
     cfg = apply_overrides(load_config("tiny"), [f"data.store={store_path!r}", "data.window=6"])
     trainer = Trainer(cfg, resolve_model_config(cfg, MotionStore.open(store_path)))

@@ -82,7 +82,8 @@ def test_keypoint_models_run_on_the_same_path(tmp_path, representation, motion):
     from posebert_jax.config.loading import apply_overrides, load_config
     from posebert_jax.evaluation.evaluate import sequence_model
     from posebert_jax.data.store import MotionStore
-    from posebert_jax.training.train import Trainer, resolve_model_config
+    from posebert_jax.training.train import Trainer
+    from posebert_jax.data.derived import resolve_model_config
     from posebert_jax.maths.skeleton import Skeleton
     from posebert_jax.data.store import write_store
     arms = Skeleton(("Hips", "Spine", "LeftArm", "RightArm"), (-1, 0, 1, 1),

@@ -11,7 +11,8 @@ from motion_fixtures import write_tiny_store
 from posebert_jax.training.checkpoint import CheckpointError
 from posebert_jax.config.loading import apply_overrides, load_config
 from posebert_jax.data.store import MotionStore
-from posebert_jax.training.train import Trainer, pose_loss, resolve_model_config, train_and_evaluate
+from posebert_jax.training.train import Trainer, pose_loss, train_and_evaluate
+from posebert_jax.data.derived import resolve_model_config
 
 
 @pytest.fixture(scope="module")

@@ -382,7 +382,8 @@ def bench(config: str = "lafan", k: int = 8, steps: int = 20, rounds: int = 3,
     from posebert_jax.data import pipeline as data_lib
     from posebert_jax.config.loading import apply_overrides, load_config
     from posebert_jax.data.store import MotionStore
-    from posebert_jax.training.train import Trainer, _to_device, resolve_model_config
+    from posebert_jax.training.train import Trainer, _to_device
+    from posebert_jax.data.derived import resolve_model_config
     base = apply_overrides(load_config(config), list(overrides))
     store = MotionStore.open(base.data.store)
     cfgs = [apply_overrides(base, [f"train.seed={s}"]) for s in range(k)]

@@ -34,6 +34,7 @@ from posebert_jax.training import parallel
 from posebert_jax.training.checkpoint import CheckpointError, RunCheckpointer, verify
 from posebert_jax.config.loading import save_config, to_dict
 from posebert_jax.config.sections import Config
+from posebert_jax.data.derived import resolve_model_config
 from posebert_jax.maths.kinematics import positions_root_at_origin
 from posebert_jax.models.posebert import PoseBERT, build_model
 from posebert_jax.config.sections import PoseBERTConfig
