@@ -4,9 +4,9 @@
     taskset -c 0 python benchmarks/bench_multirun.py --quick         # one core (1-core ratio)
     python benchmarks/bench_multirun.py --k 8 --widths all 4 --out benchmarks/results/multirun.json
 
-Measured side by side in one process (`posebert_jax.training.multirun.bench`): rounds of `--steps` lone
-train steps (`Trainer.train_step`, the lone loop's program) and `--steps` steps of each K-run
-program (`multirun.make_vmapped_step`, K members differing in seed), medians over rounds.
+Measured side by side in one process (`posebert_jax.bench.multirun.bench`): rounds of `--steps`
+lone train steps (the lone loop's program) and `--steps` steps of each K-run program
+(`training.multirun.make_vmapped_step`, K members differing in seed), medians over rounds.
 "with data": every step draws fresh batches the way the loops do (the lone run one batch, the
 group one per member, stacked on the host); "compute only": one fixed batch. Ratio =
 K * t(lone step) / t(K-run step), > 1 means the K-run trains K runs faster than running them one
@@ -27,78 +27,9 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-
-def machine() -> dict:
-    """bench.machine_info() (CPU model, usable cores, bf16 hardware, jax, load)."""
-    from posebert_jax.bench.train_step import machine_info
-    return machine_info()
-
-
-def _best(f, *args, reps: int) -> tuple[float, float]:
-    """(best wall s, best cpu s) of `reps` calls of jitted f."""
-    jax.block_until_ready(f(*args))
-    walls, cpus = [], []
-    for _ in range(reps):
-        w0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(f(*args))
-        walls.append(time.perf_counter() - w0)
-        cpus.append(time.process_time() - c0)
-    return min(walls), min(cpus)
-
-
-def matmul_rates(k: int, reps: int) -> dict:
-    """GFLOP/s of an f32 1024^3 dot and of the lafan step's widest matmul (512 tokens x 260 -> 256,
-    the regressor's first layer) alone and as a K-batched dot_general; from the best wall time and
-    (in "*_cpu") from the best CPU time, the one to read on a core shared with other processes."""
-    rng = np.random.default_rng(0)
-    r = lambda *s: jnp.asarray(rng.standard_normal(s), jnp.float32)  # noqa: E731
-    out = {}
-    m, kk, nn = 512, 260, 256
-    f = 2 * m * kk * nn
-    bmm = jax.jit(lambda a, b: jnp.einsum("bmk,bkn->bmn", a, b))
-    for name, fn, args, flops, n in (
-            ("peak_1024^3", jax.jit(jnp.dot), (r(1024, 1024), r(1024, 1024)), 2 * 1024 ** 3, reps),
-            ("step_shape_lone", jax.jit(jnp.dot), (r(m, kk), r(kk, nn)), f, reps * 5),
-            (f"step_shape_batched_{k}", bmm, (r(k, m, kk), r(k, kk, nn)), k * f, reps)):
-        w, c = _best(fn, *args, reps=n)
-        out[name] = flops / w / 1e9
-        out[name + "_cpu"] = flops / max(c, 1e-9) / 1e9
-    return out
-
-
-def dispatch_overhead_ms(reps: int = 50) -> tuple[float, float]:
-    """(wall ms, CPU ms) of a jitted identity on the lafan step's argument pytrees (params,
-    optimizer state, batch, step), donated: what one step pays besides its kernels."""
-    import dataclasses
-
-    from posebert_jax.data import pipeline as data_lib
-    from posebert_jax.config.loading import load_config
-    from posebert_jax.data.store import MotionStore
-    from posebert_jax.training.train import Trainer, _to_device
-    from posebert_jax.data.derived import resolve_model_config
-    cfg = load_config("lafan")
-    store = MotionStore.open(cfg.data.store)
-    mc = resolve_model_config(cfg, store)
-    tr = Trainer(dataclasses.replace(cfg, model=mc), mc, store.skeleton)
-    st = tr.init_state()
-    b = _to_device(next(iter(data_lib.make_train_dataset(
-        store, cfg.data.train_split, window=cfg.data.window, batch_size=cfg.train.batch_size,
-        seed=0, data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=cfg.augment))))
-    ident = jax.jit(lambda p, o, b, s: (p, o, {"loss": jnp.sum(b["valid"]) * s}),
-                    donate_argnums=(0, 1))
-    p, o, m = ident(st.params, st.opt_state, b, jnp.asarray(0))
-    t0, c0 = time.perf_counter(), time.process_time()
-    for i in range(reps):
-        p, o, m = ident(p, o, b, jnp.asarray(i))
-    jax.block_until_ready(m)
-    return (1000 * (time.perf_counter() - t0) / reps, 1000 * (time.process_time() - c0) / reps)
-
 
 def table(res: dict, k: int) -> str:
+    """The Markdown table of `bench`'s result: per mode and program, ms/step and the ratios."""
     rows = ["| mode | program | wall ms/step | CPU ms/step | ratio (wall) | ratio (CPU) | GFLOP/s (CPU) |",
             "|---|---|---|---|---|---|---|"]
     for mode in ("with_data", "compute_only"):
@@ -132,11 +63,14 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.quick:
         a.steps, a.rounds = 3, 3
-    from posebert_jax.training.multirun import bench
+    from posebert_jax.bench.machine import machine_info, matmul_rates
+    from posebert_jax.bench.step import dispatch_overhead_ms
+    from posebert_jax.common.files import atomic_write
+    from posebert_jax.bench.multirun import bench
 
     widths = tuple(None if w == "all" else int(w) for w in a.widths)
     t_start = time.perf_counter()
-    info = machine()
+    info = machine_info()
     print(f"machine: {info['cpu']}, {info['cores']} usable cores, jax {info['jax']}, "
           f"load avg {info['load_avg_1min']}", flush=True)
     mm = matmul_rates(a.k, reps=3 if a.quick else 5)
@@ -157,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\ntotal {res['seconds']:.0f} s")
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(res, indent=1, default=float))
+        atomic_write(a.out, json.dumps(res, indent=1, default=float))
         print("wrote", a.out)
     return 0
 

@@ -21,7 +21,7 @@ import numpy as np
 from flax import nnx
 
 from posebert_jax.config.loading import load_config
-from posebert_jax.models.posebert import build_model
+from posebert_jax.models.build import build_model
 from posebert_jax.inference.streaming import StreamingRefiner
 
 

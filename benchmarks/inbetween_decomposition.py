@@ -2,7 +2,7 @@
 
     python benchmarks/inbetween_decomposition.py --workdir runs/lafan_long [--split test] [--last]
 
-On the LAFAN1 transition windows of `tasks.inbetween` (10 context frames, one target, 5 / 15 /
+On the LAFAN1 transition windows of `evaluation.inbetween` (10 context frames, one target, 5 / 15 /
 30 missing frames between; canonicalised; L2P normalised by the train split), L2P of global
 positions for each mix of local rotations {Interpolation (slerp), the model, ground truth} and
 root path {linear interpolation, ground truth}, as a ratio to Interpolation's:
@@ -11,10 +11,6 @@ root path {linear interpolation, ground truth}, as a ratio to Interpolation's:
     model rot + true root     what a model that also predicted the root perfectly would score
     true rot + interp root    what perfect rotations with the interpolated root score (the
                               bound for a rotations-only model such as PoseBERT)
-
-Measured on `lafan_long` (3,000 steps), test split, 27 windows: model 1.04 / 0.92 / 0.95x,
-with the true root 1.00 / 0.87 / 0.89x, true rotations 0.59 / 0.40 / 0.42x: the gap to the
-benchmark's specialised models (~0.4x at 30 frames) is in the rotations, not the root path.
 """
 from __future__ import annotations
 
@@ -23,11 +19,9 @@ import os
 
 import numpy as np
 
-from posebert_jax.evaluation import baselines
-from posebert_jax.evaluation import metrics
+from posebert_jax.evaluation import baselines, inbetween, metrics
+from posebert_jax.evaluation.evaluate import load_sequence_model, split_clips
 from posebert_jax.maths import np_rotations as npr
-from posebert_jax.evaluation import tasks
-from posebert_jax.evaluation.evaluate import load_sequence_model
 
 
 def main(argv=None) -> int:
@@ -35,19 +29,19 @@ def main(argv=None) -> int:
     p.add_argument("--workdir", required=True, help="a trained run folder (window >= 41 frames)")
     p.add_argument("--split", default="test", help="split to score (default: %(default)s)")
     p.add_argument("--last", action="store_true", help="last checkpoint instead of best/")
-    p.add_argument("--lengths", type=int, nargs="+", default=list(tasks.INBETWEEN_LENGTHS))
+    p.add_argument("--lengths", type=int, nargs="+", default=list(inbetween.INBETWEEN_LENGTHS))
     a = p.parse_args(argv)
     best = not a.last and os.path.isdir(os.path.join(a.workdir, "best"))
     model, _, store = load_sequence_model(a.workdir, best=best)
     sk, up = store.skeleton, (store.manifest or {}).get("up_axis", "y")
-    seqs, roots = tasks.split_clips(store, a.split)
-    tr, trr = tasks.split_clips(store, "train")
+    seqs, roots = split_clips(store, a.split)
+    tr, trr = split_clips(store, "train")
     fwd = (0.0, 1.0, 0.0)
-    rot, root = tasks.lafan_windows(seqs, roots, 65, 40)
+    rot, root = inbetween.lafan_windows(seqs, roots, 65, 40)
     if rot is None:
         p.error(f"{a.workdir}: split {a.split!r} has no sequence longer than 65 frames")
-    rot, root = tasks.canonicalise_windows(rot, root, sk, n_past=10, up_axis=up, forward_axis=fwd)
-    mean, std = tasks.lafan_position_stats(tr, trr, sk, n_past=10, up_axis=up, forward_axis=fwd)
+    rot, root = inbetween.canonicalise_windows(rot, root, sk, n_past=10, up_axis=up, forward_axis=fwd)
+    mean, std = inbetween.lafan_position_stats(tr, trr, sk, n_past=10, up_axis=up, forward_axis=fwd)
     print(f"{a.workdir}: {len(rot)} windows of split {a.split!r}; L2P / Interpolation's\n")
     print("| transition | interp L2P | model rot + interp root | model rot + true root | "
           "true rot + interp root |\n|---|---|---|---|---|")

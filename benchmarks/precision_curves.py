@@ -14,28 +14,31 @@ import argparse
 import dataclasses
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from posebert_jax.bench import train_step as bench
+from posebert_jax.bench.inputs import synthetic_store
 from posebert_jax.config.loading import apply_overrides, load_config
+from posebert_jax.data.derived import resolve_model_config
 from posebert_jax.data.pipeline import make_train_dataset
 from posebert_jax.data.store import MotionStore
+from posebert_jax.training.step import train_step
 from posebert_jax.training.train import Trainer
-from posebert_jax.data.derived import resolve_model_config
 
 
 def curve(cfg, store, steps: int, dropout_seed: int) -> tuple[np.ndarray, float]:
     model_cfg = resolve_model_config(cfg, store)
     cfg = dataclasses.replace(cfg, model=model_cfg)
     tr = Trainer(cfg, model_cfg, store.skeleton)
-    tr.base_key = jax.random.key(dropout_seed, impl="unsafe_rbg")
-    ds = make_train_dataset(store, cfg.data.train_split, window=cfg.data.window,
-                            batch_size=cfg.train.batch_size, seed=0, data_cfg=cfg.data,
-                            mask_cfg=cfg.mask, aug_cfg=cfg.augment)
+    # the same init (train.seed) for every curve, dropout from `dropout_seed`
+    step_fn = jax.jit(partial(train_step, tr.graphdef, tr.tx, tr.loss,
+                              base_key=jax.random.key(dropout_seed, impl="unsafe_rbg")),
+                      donate_argnums=(0, 1))
+    ds = make_train_dataset(cfg, store, seed=0, num_workers=0)
     it = iter(ds)
     st = tr.init_state()
     p, o = st.params, st.opt_state
@@ -43,7 +46,7 @@ def curve(cfg, store, steps: int, dropout_seed: int) -> tuple[np.ndarray, float]
     t0 = time.perf_counter()
     for s in range(steps):
         b = {k: jnp.asarray(v) for k, v in next(it).items()}
-        p, o, m = tr.train_step(p, o, b, jnp.asarray(s))
+        p, o, m = step_fn(p, o, b, jnp.asarray(s))
         losses.append(m["loss"])
     losses = np.asarray(jax.device_get(losses))
     return losses, time.perf_counter() - t0
@@ -58,7 +61,7 @@ def main():
     a = ap.parse_args()
     base = apply_overrides(load_config(a.preset), [f"train.steps={a.steps}"])
     with tempfile.TemporaryDirectory() as d:
-        store = MotionStore.open(a.store or bench.synthetic_store(
+        store = MotionStore.open(a.store or synthetic_store(
             Path(d) / "s", base.model.num_joints, base.data.train_split, name="curves",
             lengths=(4000, 1000)))
         runs = {}

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import time
 from functools import partial
@@ -46,12 +45,12 @@ def main(argv=None) -> dict:
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
 
-    import jax
+    from posebert_jax.bench.machine import jax_matmul_peak
+    from posebert_jax.common.files import write_json
     from posebert_jax.config.loading import apply_overrides, load_config
-    from posebert_jax.evaluation.evaluate import DENOISE, FILL, evaluate_sequences, split_rotmats
-    from posebert_jax.bench.train_step import jax_matmul_peak
-    from posebert_jax.training.checkpoint import RunCheckpointer
     from posebert_jax.data.sources.lafan import ensure_lafan
+    from posebert_jax.evaluation.evaluate import DENOISE, FILL, evaluate_sequences, split_rotmats
+    from posebert_jax.training.checkpoint import RunCheckpointer
     from posebert_jax.training.train import TrainState, train_and_evaluate
 
     peak = jax_matmul_peak(4096, "float32", 5)
@@ -134,7 +133,7 @@ def main(argv=None) -> dict:
               "baselines": b, "rows": rows, "first_win_step": first_win,
               "eval_seconds": round(eval_s, 1)}
     if a.json:
-        Path(a.json).write_text(json.dumps(result, indent=2) + "\n")
+        write_json(a.json, result)
     return result
 
 

@@ -54,7 +54,7 @@ def param_table(model_cfg) -> tuple[int, dict[str, int]]:
     import jax
     from flax import nnx
 
-    from posebert_jax.models.posebert import build_model
+    from posebert_jax.models.build import build_model
     abstract = nnx.eval_shape(lambda: build_model(model_cfg, nnx.Rngs(0)))
     groups: dict[str, int] = {}
     for path, leaf in jax.tree_util.tree_leaves_with_path(nnx.state(abstract, nnx.Param)):
@@ -95,10 +95,7 @@ def cmd_data(args) -> int:
     store = MotionStore.open(cfg.data.store)
     print(f"store {store.path}: {store.num_frames} frames, {store.num_joints} joints, "
           f"{store.fps:g} fps, frames per split {dict((k, v['num_frames']) for k, v in store.manifest['splits'].items())}")
-    ds = data_lib.make_train_dataset(
-        store, cfg.data.train_split, window=cfg.data.window, batch_size=cfg.train.batch_size,
-        seed=cfg.train.seed, data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=cfg.augment,
-        num_workers=args.workers)
+    ds = data_lib.make_train_dataset(cfg, store, num_workers=args.workers)
     it = iter(ds)
     for i in range(args.show):
         batch = next(it)
@@ -117,12 +114,12 @@ def cmd_data(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from posebert_jax.sweeps.sweep import main as sweep_main
+    from posebert_jax.sweeps.cli import main as sweep_main
     return sweep_main(args)
 
 
 def cmd_bench(args) -> int:
-    from posebert_jax.bench.train_step import run
+    from posebert_jax.bench.suite import run
     return run(args)
 
 
@@ -333,14 +330,14 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Each point of the study trains in its own work dir and process "
                                    "(finished ones skipped, interrupted ones resumed), is scored on "
                                    "the test split, and lands in OUT/results.md|csv|png.")
-    from posebert_jax.sweeps.sweep import add_arguments as add_sweep_arguments
+    from posebert_jax.sweeps.cli import add_arguments as add_sweep_arguments
     add_sweep_arguments(p)
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("bench", help="time our train step against a PyTorch twin (same model), "
                                      "side by side; --json writes the records",
                        description="Needs the optional extra: pip install 'posebert-jax[bench]'.")
-    from posebert_jax.bench.train_step import add_arguments as add_bench_arguments
+    from posebert_jax.bench.suite import add_arguments as add_bench_arguments
     add_bench_arguments(p)
     p.set_defaults(func=cmd_bench)
 
@@ -366,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     from posebert_jax.formats.motion import MocapFormatError
     from posebert_jax.data.sources.fetch import FetchError
     from posebert_jax.data.store import StoreError
-    from posebert_jax.sweeps.sweep import StudyError
+    from posebert_jax.sweeps.studies import StudyError
     from posebert_jax.training.workdir import WorkdirBusy
     known = (StudyError, ConfigError, CheckpointError, StoreError, FetchError, MocapFormatError,
              BodyModelFormatError, FileNotFoundError, WorkdirBusy, FloatingPointError)

@@ -1,6 +1,7 @@
-"""The benchmark's fairness and bookkeeping: the PyTorch twin computes our model (same weights,
-same outputs, same loss and optimizer step), the analytic FLOP count agrees with XLA's cost
-analysis, and a tiny bench run writes the JSON schema the README documents."""
+"""The benchmark's fairness and bookkeeping (posebert_jax/bench): the PyTorch twin computes our
+model (same weights, same outputs, same loss and optimizer step), the analytic FLOP count agrees
+with XLA's cost analysis, and a tiny `posebert-jax bench` run writes the JSON schema the README
+documents."""
 import dataclasses
 import json
 
@@ -10,9 +11,12 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from posebert_jax.bench import train_step as bench
+from posebert_jax.bench import suite
+from posebert_jax.bench.flops import train_step_flops, xla_flops
+from posebert_jax.bench.inputs import chain_skeleton, random_batch
 from posebert_jax.config.presets import model_preset
 from posebert_jax.models.posebert import PoseBERT
+from posebert_jax.training.precision import bf16_hardware
 
 torch = pytest.importorskip("torch", reason="the PyTorch twin needs the optional 'bench' extra")
 from posebert_jax.bench.torch_twin import TorchPoseBERT, TorchTrainStep, load_jax_params  # noqa: E402
@@ -43,7 +47,7 @@ def test_twin_forward_equals_ours_on_the_same_weights(name):
     twin = TorchPoseBERT(cfg)
     load_jax_params(twin, params)
     twin.eval()
-    b = bench.random_batch(cfg, 3, 12, seed=1)
+    b = random_batch(cfg, 3, 12, seed=1)
     b["mask"][0, :5] = 0.0  # a gap at the start
     b["mask"][2] = 0.0      # no visible frame at all
     ours = model(jnp.asarray(b["inputs"]), jnp.asarray(b["mask"]))
@@ -68,10 +72,10 @@ def test_twin_train_step_matches_ours_without_dropout():
     from posebert_jax.training.train import Trainer
     cfg = apply_overrides(load_config("tiny"), ["model.dropout=0.0", "train.position_weight=2.0",
                                                 "optim.clip_norm=0.5", "optim.lr=0.01"])
-    sk = bench.chain_skeleton(cfg.model.num_joints)
+    sk = chain_skeleton(cfg.model.num_joints)
     tr = Trainer(cfg, cfg.model, sk)
     st = tr.init_state()
-    b = bench.random_batch(cfg.model, 4, 8, seed=2)
+    b = random_batch(cfg.model, 4, 8, seed=2)
     twin = TorchTrainStep(cfg, cfg.model, sk, params=st.params)
     p0 = jax.tree.map(np.asarray, st.params)
     params, _, m = tr.train_step(st.params, st.opt_state, {k: jnp.asarray(v) for k, v in b.items()},
@@ -97,11 +101,11 @@ def test_flop_count_agrees_with_xla(preset, B, T):
     from posebert_jax.training.train import Trainer
     cfg = load_config(preset)
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dropout=0.0))
-    tr = Trainer(cfg, cfg.model, bench.chain_skeleton(cfg.model.num_joints))
+    tr = Trainer(cfg, cfg.model, chain_skeleton(cfg.model.num_joints))
     st = tr.init_state()
-    b = {k: jnp.asarray(v) for k, v in bench.random_batch(cfg.model, B, T).items()}
-    xla = bench.xla_flops(tr.train_step.lower(st.params, st.opt_state, b, jnp.asarray(0)).compile())
-    ours = bench.train_step_flops(cfg.model, B, T)
+    b = {k: jnp.asarray(v) for k, v in random_batch(cfg.model, B, T).items()}
+    xla = xla_flops(tr.train_step.lower(st.params, st.opt_state, b, jnp.asarray(0)).compile())
+    ours = train_step_flops(cfg.model, B, T)
     assert xla is not None
     assert ours <= xla <= (1.6 if preset == "tiny" else 1.25) * ours, (ours, xla)
 
@@ -113,12 +117,12 @@ def test_flop_count_by_hand():
     block = 2 * N * (512 * 1536 + 512 * 512 + 2 * 512 * 512) + 2 * 2 * 32 * 8 * 16 * 16 * 64
     reg = 2 * N * (656 * 512 + 512 * 144)
     fwd = 2 * N * 144 * 512 + 4 * block + 4 * reg
-    assert bench.train_step_flops(m, 32, 16) == 3 * fwd - 2 * N * 144 * 512
+    assert train_step_flops(m, 32, 16) == 3 * fwd - 2 * N * 144 * 512
 
 
 def test_tiny_bench_run_writes_the_json_schema(tmp_path):
     out = tmp_path / "out.json"
-    rc = bench.main(["--presets", "tiny", "--sizes", "B4xT8", "--precisions", "fp32", "bf16",
+    rc = suite.main(["--presets", "tiny", "--sizes", "B4xT8", "--precisions", "fp32", "bf16",
                      "--steps", "2", "--warmup", "1", "--peak-n", "128", "256", "--json", str(out),
                      "--no-progress", "--nnx-layers", "--threads", "1"])
     assert rc == 0
@@ -132,7 +136,7 @@ def test_tiny_bench_run_writes_the_json_schema(tmp_path):
                 "jax_seq_per_s", "analytic_gflop", "xla_gflop", "jax_compile_s", "jax_ms_iqr"):
         assert key in fp32, key
     assert fp32["jax_ms_median"] > 0 and fp32["torch_ms_median"] > 0
-    # the before/after baseline (nnx layers) and the peaks measured right before the case
+    # the plain-nnx-layers baseline and the peaks measured right before the case
     assert fp32["jax_nnx_ms_median"] > 0
     assert fp32["speedup_vs_nnx_layers"] == pytest.approx(
         fp32["jax_nnx_ms_median"] / fp32["jax_ms_median"], rel=1e-2)
@@ -140,7 +144,7 @@ def test_tiny_bench_run_writes_the_json_schema(tmp_path):
     assert fp32["jax_fraction_of_peak"] == pytest.approx(  # stored to 3 decimals
         fp32["jax_gflops"] / fp32["peaks_gflops"]["jax_fp32"], rel=1e-2, abs=6e-4)
     assert fp32["jax_seq_per_s"] == pytest.approx(4 / (fp32["jax_ms_median"] / 1000), rel=1e-2)
-    if bench.bf16_hardware() is None:
+    if bf16_hardware() is None:
         assert "skipped" in recs[1]
     else:
         assert recs[1]["jax_ms_median"] > 0

@@ -12,7 +12,8 @@ from motion_fixtures import write_tiny_store
 
 from posebert_jax.models.bigru import BiGRU, BiGRULayer
 from posebert_jax.config.loading import apply_overrides, load_config
-from posebert_jax.models.posebert import PoseBERT, build_model, count_params
+from posebert_jax.models.build import build_model, count_params
+from posebert_jax.models.posebert import PoseBERT
 from posebert_jax.config.sections import PoseBERTConfig
 from posebert_jax.data.store import MotionStore
 from posebert_jax.training.train import Trainer, train_and_evaluate
@@ -123,8 +124,7 @@ def test_bigru_trains_with_the_same_pipeline(store_path, tmp_path):
     trainer = Trainer(cfg, resolve_model_config(cfg, store))
     assert isinstance(trainer.model(trainer.init_params), BiGRU)
     from posebert_jax.data import pipeline as data_lib
-    ds = data_lib.make_train_dataset(store, "train", window=8, batch_size=8, seed=0,
-                                     data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=cfg.augment)
+    ds = data_lib.make_train_dataset(cfg, store, "train", batch_size=8, seed=0)
     batch = {k: jnp.asarray(v) for k, v in next(iter(ds)).items()}
     state = trainer.init_state()
     params, opt = state.params, state.opt_state

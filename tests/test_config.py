@@ -1,13 +1,15 @@
 """Config: presets, overrides, unknown keys, type checks, file round trips."""
 import json
+import re
 
 import pytest
 
-from posebert_jax.config.loading import PRESETS, ConfigError, apply_overrides, from_dict, load_config, save_config, to_dict
+from posebert_jax.config.loading import ConfigError, apply_overrides, from_dict, load_config, save_config, to_dict
+from posebert_jax.config.presets import names as preset_names
 from posebert_jax.config.sections import Config
 
 
-@pytest.mark.parametrize("name", PRESETS)
+@pytest.mark.parametrize("name", preset_names())
 def test_presets_load_and_round_trip_through_json(name, tmp_path):
     cfg = load_config(name)
     assert isinstance(cfg, Config) and cfg.name == name
@@ -26,15 +28,18 @@ def test_overrides_set_nested_values_with_types():
 
 
 @pytest.mark.parametrize("bad, match", [
-    ("optim.lrr=1", "unknown config key"),
-    ("nosuch.x=1", "unknown config key"),
-    ("train.steps=abc", "expected an integer"),
-    ("model.dropout=2.0", "dropout"),
+    ("optim.lrr=1", "unknown config key optim.lrr"),
+    ("nosuch.x=1", "unknown config key nosuch"),
+    ("train.steps=abc", "train.steps must be an integer, got 'abc'"),
+    ("model.dropout=2.0", r"model.dropout must be in \[0, 1\), got 2.0"),
     ("optim=1", "is a section"),
     ("train.steps", "section.key=value"),
-    ("train.steps=0", "steps must be > 0"),
-    ("ckpt.every=0", "every must be > 0"),
-    ("optim.schedule='linear'", "schedule"),
+    ("train.steps=0", "train.steps must be > 0, got 0"),
+    ("ckpt.every=0", "ckpt.every must be > 0, got 0"),
+    ("optim.schedule='linear'", r"optim.schedule must be one of \('constant', 'cosine'\), got 'linear'"),
+    ("augment.up_axis='w'", r"augment.up_axis must be one of \('x', 'y', 'z'\) or None"),
+    ("data.window=100", r"data.window must be <= model.max_len=64 .*, got 100$"),
+    ("mask.mask_lower=0.3", r"mask.mask_lower must be <= mask.mask_upper=0.25, got 0.3$"),
 ])
 def test_bad_overrides_are_errors(bad, match):
     with pytest.raises(ConfigError, match=match):
@@ -45,7 +50,12 @@ def test_unknown_keys_in_a_file_are_errors(tmp_path):
     d = to_dict(load_config("tiny"))
     d["optim"]["momentum"] = 0.9
     (tmp_path / "c.json").write_text(json.dumps(d))
-    with pytest.raises(ConfigError, match="momentum"):
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(tmp_path / 'c.json'))}: optim has unknown key\(s\) \['momentum'\]"):
+        load_config(str(tmp_path / "c.json"))
+    d = to_dict(load_config("tiny"))
+    d["model"]["depth"] = 0
+    (tmp_path / "c.json").write_text(json.dumps(d))
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(tmp_path / 'c.json'))}: model.depth must be > 0, got 0$"):
         load_config(str(tmp_path / "c.json"))
     with pytest.raises(ConfigError, match="neither a preset"):
         load_config("no_such_preset")
@@ -64,7 +74,7 @@ def test_the_preset_registry_is_the_configs_package():
 
     import posebert_jax.config.presets as configs
     files = sorted(p.stem for p in Path(configs.__file__).parent.glob("*.py") if not p.stem.startswith("_"))
-    assert list(configs.names()) == files and set(PRESETS) == set(files)
+    assert list(configs.names()) == files
     assert configs.model_preset("tiny") == load_config("tiny").model
     assert configs.model_preset("tiny", depth=1).depth == 1
     with pytest.raises(ConfigError, match="known presets: .*lafan.*tiny"):
@@ -82,7 +92,7 @@ def test_every_float_must_be_finite_whatever_builds_the_config():
     for text in ("1e999", "-1e999"):  # what --set can spell
         with pytest.raises(ConfigError, match="finite|>= 0"):
             apply_overrides(cfg, [f"train.translation_weight={text}"])
-    with pytest.raises(ConfigError, match="expected a number"):
+    with pytest.raises(ConfigError, match="optim.lr must be a number, got 'nan'"):
         apply_overrides(cfg, ["optim.lr=nan"])  # a bare word is a string, not a float
 
 
@@ -96,3 +106,15 @@ def test_python_config_errors_name_file_and_line(tmp_path):
     (tmp_path / "none.py").write_text("x = 1\n")
     with pytest.raises(ConfigError, match="defines no get_config"):
         load_config(str(tmp_path / "none.py"))
+
+
+def test_the_config_package_re_exports_the_public_names():
+    import posebert_jax.config as config
+    from posebert_jax.config import errors, loading, sections
+    for name in ("Config", "PoseBERTConfig", "DataConfig", "MaskConfig", "AugmentConfig",
+                 "OptimConfig", "TrainConfig", "CkptConfig"):
+        assert getattr(config, name) is getattr(sections, name)
+    for name in ("load_config", "apply_overrides", "to_dict", "save_config"):
+        assert getattr(config, name) is getattr(loading, name)
+    assert config.ConfigError is errors.ConfigError
+    assert not hasattr(loading, "PRESETS")  # the registry is config.presets.names()

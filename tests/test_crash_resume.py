@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 from train_fixtures import rows, same_arrays, store_path, trainer_cache  # noqa: F401
 
+import posebert_jax.common.files as files_mod
 import posebert_jax.training.checkpoint as ckpt_mod
 import posebert_jax.training.train as train_mod
 import posebert_jax.training.workdir as workdir_mod
@@ -30,8 +31,11 @@ RUN = ["train.steps=30", "train.eval_every=2", "train.log_every=3", "ckpt.every=
        "train.early_stop_patience=3"]
 LRS = ("3e-2", "1e-2", "5e-2", "2e-2", "7e-3")
 
+# files_mod.atomic_write: every JSON file (run.json, config.json, MANIFEST.json) via write_json;
+# workdir_mod.atomic_write: the metrics.jsonl rewrite of a resume.
 WRITE_POINTS = [(ckpt_mod, "_write_state"), (ckpt_mod, "_write_manifest"), (ckpt_mod, "_commit"),
-                (ckpt_mod, "_remove"), (workdir_mod, "atomic_write"), (workdir_mod.MetricsLog, "write")]
+                (ckpt_mod, "_remove"), (files_mod, "atomic_write"), (workdir_mod, "atomic_write"),
+                (workdir_mod.MetricsLog, "write")]
 
 
 class Crash(BaseException):

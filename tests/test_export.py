@@ -282,7 +282,7 @@ def test_nothing_is_written_on_failure_and_existing_files_are_kept(tmp_path, goo
         Path(tmp).write_bytes(b"partial")
         raise OSError("disk full")
     with pytest.raises(OSError, match="disk full"):
-        ex.atomic_write(out, failing, force=True)
+        ex.write_output(out, failing, force=True)
     assert out.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["w.npz"]
     ex.write_export(out, arrays, dict(config, window=8), force=True)
     assert ex.read_export(out)[1]["window"] == 8

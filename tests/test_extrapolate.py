@@ -1,4 +1,4 @@
-"""PoseBERTConfig.extrapolate (model.extrapolate_ends): the starting pose of frames past the last
+"""PoseBERTConfig.extrapolate (signal.extrapolate_ends): the starting pose of frames past the last
 (before the first) visible frame continues the motion's last step, damped. Checked against a
 loop that sums the damping powers one by one, a hand-computed case, and every other backend
 (NumPy forward, PyTorch twin, ONNX)."""
@@ -10,7 +10,8 @@ import pytest
 from flax import nnx
 
 from posebert_jax.config.presets import model_preset
-from posebert_jax.models.posebert import PoseBERT, extrapolate_ends
+from posebert_jax.models.posebert import PoseBERT
+from posebert_jax.models.signal import extrapolate_ends
 
 B, T, J = 4, 12, 4
 
@@ -74,8 +75,8 @@ def test_the_model_starts_from_the_extrapolated_pose(kw):
     rng = np.random.default_rng(1)
     x = rng.normal(scale=0.3, size=(B, T, ext.cfg.input_dim)).astype(np.float32)
     m = jnp.asarray(_mask())
-    y0 = plain._initial_pose(jnp.asarray(x), m)
-    np.testing.assert_allclose(np.asarray(ext._initial_pose(jnp.asarray(x), m)),
+    y0 = plain.initial_pose(jnp.asarray(x), m)
+    np.testing.assert_allclose(np.asarray(ext.initial_pose(jnp.asarray(x), m)),
                                np.asarray(extrapolate_ends(y0, m, 0.8)), atol=1e-6)
     a, b = ext(x, m), plain(x, m)
     assert not np.allclose(np.asarray(a["sixd"])[0, 8:], np.asarray(b["sixd"])[0, 8:])

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-import posebert_jax.models.posebert as model_lib
 from posebert_jax.models import layers
+from posebert_jax.models.posebert import PoseBERT
 from posebert_jax.config.presets import model_preset
 
 
@@ -119,15 +119,8 @@ def test_dropout_equals_nnx_dropout_bit_for_bit(dtype):
                                   np.asarray(drop(x, deterministic=False, rngs=rbg), np.float32))
 
 
-def _nnx_layers(monkeypatch):
-    monkeypatch.setattr(model_lib, "_linear", lambda n_in, n_out, *, dtype, rngs, **kw: nnx.Linear(
-        n_in, n_out, dtype=dtype, param_dtype=jnp.float32, rngs=rngs, **kw))
-    monkeypatch.setattr(model_lib, "_dropout",
-                        lambda layer, x, key: layer(x, deterministic=key is None, rngs=key))
-
-
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
-def test_posebert_on_these_layers_equals_posebert_on_nnx_layers(dtype, monkeypatch):
+def test_posebert_on_these_layers_equals_posebert_on_nnx_layers(dtype):
     cfg = model_preset("tiny", dtype=dtype, init_from="input", start_filter=3,
                        start_filter_gate=True, noise_conditioning=True)
     rng = np.random.default_rng(0)
@@ -143,11 +136,11 @@ def test_posebert_on_these_layers_equals_posebert_on_nnx_layers(dtype, monkeypat
             return jnp.sum(out["sixd"] ** 2) + jnp.sum(out["layers"] ** 2)
         return jax.jit(jax.value_and_grad(loss))(params)
 
-    fast = loss_and_grads(model_lib.PoseBERT(cfg, rngs=nnx.Rngs(0)))
-    with monkeypatch.context() as m:
-        _nnx_layers(m)
-        slow_model = model_lib.PoseBERT(cfg, rngs=nnx.Rngs(0))
-        assert type(slow_model.embed) is nnx.Linear
+    fast = loss_and_grads(PoseBERT(cfg, rngs=nnx.Rngs(0)))
+    with layers.nnx_reference():
+        slow_model = PoseBERT(cfg, rngs=nnx.Rngs(0))
+        assert all(type(m) is nnx.Linear for m in (
+            slow_model.embed, slow_model.blocks[0].ff.fc1, slow_model.regressors[0].fc2))
         slow = loss_and_grads(slow_model)
     tol = 1e-5 if dtype == "float32" else 3e-2
     np.testing.assert_allclose(float(fast[0]), float(slow[0]), rtol=tol)

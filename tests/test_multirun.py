@@ -55,16 +55,14 @@ def test_chained_and_one_vmap_programs_take_the_lone_steps(store_path):
 
     from posebert_jax.data import pipeline as data_lib
     from posebert_jax.data.store import MotionStore
-    from posebert_jax.training.train import Trainer, _to_device
+    from posebert_jax.training.train import Trainer, to_device
     from posebert_jax.data.derived import resolve_model_config
     store = MotionStore.open(store_path)
     cfgs = [_cfg(store_path, m) for m in MEMBERS]
     mc = resolve_model_config(cfgs[0], store)
     cfgs = [dataclasses.replace(c, model=mc) for c in cfgs]
     trainers = [Trainer(c, mc, store.skeleton) for c in cfgs]
-    iters = [iter(data_lib.make_train_dataset(
-        store, c.data.train_split, window=c.data.window, batch_size=c.train.batch_size,
-        seed=c.train.seed, data_cfg=c.data, mask_cfg=c.mask, aug_cfg=c.augment)) for c in cfgs]
+    iters = [iter(data_lib.make_train_dataset(c, store)) for c in cfgs]
     host = [[next(it) for it in iters] for _ in range(3)]        # [step][member]
     hp, keys = multirun.member_hparams(cfgs), jax.numpy.stack([t.base_key for t in trainers])
     lone = []
@@ -72,7 +70,7 @@ def test_chained_and_one_vmap_programs_take_the_lone_steps(store_path):
         st = t.init_state()
         p, o = st.params, st.opt_state
         for s in range(3):
-            p, o, m = t.train_step(p, o, _to_device(host[s][k]), jax.numpy.asarray(s))
+            p, o, m = t.train_step(p, o, to_device(host[s][k]), jax.numpy.asarray(s))
         lone.append((p, m))
     finals = {}
     for width in (None, 2):

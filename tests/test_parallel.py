@@ -20,7 +20,8 @@ from motion_fixtures import TINY_SKELETON, smooth_motion, write_tiny_store
 
 from posebert_jax.data import pipeline as data_lib
 from posebert_jax.training import parallel
-from posebert_jax.config.errors import ConfigError, apply_overrides, load_config
+from posebert_jax.config.errors import ConfigError
+from posebert_jax.config.loading import apply_overrides, load_config
 from posebert_jax.data.store import MotionStore, write_store
 from posebert_jax.training.train import Trainer, train_and_evaluate
 
@@ -53,10 +54,8 @@ def id_store(tmp_path_factory):
 
 
 def _stream(store, batch_size, shard_index=0, shard_count=1, **kw):
-    cfg = load_config("tiny")
     return iter(data_lib.make_train_dataset(
-        store, "train", window=8, batch_size=batch_size, seed=3, data_cfg=cfg.data,
-        mask_cfg=cfg.mask, aug_cfg=data_lib.no_augmentation(cfg.augment),
+        load_config("tiny"), store, "train", batch_size=batch_size, seed=3, augment=False,
         shard_index=shard_index, shard_count=shard_count, **kw))
 
 
@@ -87,10 +86,8 @@ def test_one_process_one_device_changes_nothing(id_store):
     dp = parallel.setup(0, 8)
     assert dp.num_devices == 1 and not dp.active
     assert dp.stream_kwargs() == {"batch_size": 8, "shard_index": 0, "shard_count": 1}
-    cfg = load_config("tiny")
-    plain = iter(data_lib.make_train_dataset(   # the call train_and_evaluate made before
-        id_store, "train", window=8, batch_size=8, seed=3, data_cfg=cfg.data, mask_cfg=cfg.mask,
-        aug_cfg=data_lib.no_augmentation(cfg.augment)))
+    plain = iter(data_lib.make_train_dataset(   # the whole stream, no shard arguments
+        load_config("tiny"), id_store, "train", batch_size=8, seed=3, augment=False))
     sharded = _stream(id_store, **dp.stream_kwargs())
     for _ in range(3):
         a, b = next(plain), next(sharded)
@@ -138,7 +135,8 @@ CHILD = textwrap.dedent("""
         from posebert_jax.training.parallel import initialize_distributed
         assert initialize_distributed(f"localhost:{port}", 2, int(rank))
     import numpy as np
-    from posebert_jax.config.errors import ConfigError, apply_overrides, load_config
+    from posebert_jax.config.errors import ConfigError
+    from posebert_jax.config.loading import apply_overrides, load_config
     from posebert_jax.training.train import train_and_evaluate
     assert jax.device_count() == 4, jax.devices()
     cfg = apply_overrides(load_config("tiny"), [f"data.store={store!r}", *json.loads(overrides)])

@@ -6,22 +6,22 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from posebert_jax.training import train
+from posebert_jax.training import precision, train
 from posebert_jax.config.presets import model_preset
 from posebert_jax.models.posebert import PoseBERT
 
 
 def test_auto_never_picks_bf16_without_hardware_or_a_faster_probe(monkeypatch):
     m = model_preset("tiny")
-    monkeypatch.setattr(train, "bf16_hardware", lambda: None)
-    monkeypatch.setattr(train, "bf16_is_faster", lambda *a: True)
-    assert train.resolve_precision("auto", m, 256).dtype == "float32"
-    monkeypatch.setattr(train, "bf16_hardware", lambda: "amx_bf16")
-    assert train.resolve_precision("auto", m, 256).dtype == "bfloat16"
-    monkeypatch.setattr(train, "bf16_is_faster", lambda *a: False)
-    assert train.resolve_precision("auto", m, 256).dtype == "float32"
-    assert train.resolve_precision("bf16", m, 256).dtype == "bfloat16"
-    assert train.resolve_precision("fp32", m, 256) == m
+    monkeypatch.setattr(precision, "bf16_hardware", lambda: None)
+    monkeypatch.setattr(precision, "bf16_is_faster", lambda *a: True)
+    assert precision.resolve_precision("auto", m, 256).dtype == "float32"
+    monkeypatch.setattr(precision, "bf16_hardware", lambda: "amx_bf16")
+    assert precision.resolve_precision("auto", m, 256).dtype == "bfloat16"
+    monkeypatch.setattr(precision, "bf16_is_faster", lambda *a: False)
+    assert precision.resolve_precision("auto", m, 256).dtype == "float32"
+    assert precision.resolve_precision("bf16", m, 256).dtype == "bfloat16"
+    assert precision.resolve_precision("fp32", m, 256) == m
 
 
 def test_trainer_computes_in_the_resolved_dtype_with_f32_master_weights():

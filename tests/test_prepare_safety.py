@@ -167,6 +167,8 @@ path = sys.argv[1]
 S.write_store(path, name="old", skeleton=sk, fps=30, sequences=[seq("s", 5)], source="t")
 real, calls = os.replace, []
 def replace(a, b):
+    if not os.path.isdir(a):  # a file's atomic write inside the new store
+        return real(a, b)
     calls.append(a)
     if sys.argv[2] == "swap" and len(calls) == 2:
         os._exit(9)  # killed between the two renames: no handler runs
@@ -299,18 +301,19 @@ def test_duplicate_joint_names_are_rejected(tmp_path):
 
 
 def test_training_on_a_store_shorter_than_the_window_warns(tmp_path, caplog):
+    from posebert_jax.config.sections import Config, DataConfig
     from posebert_jax.data.pipeline import make_train_dataset
     sk = Skeleton(("a", "b"), (-1, 0), np.array([[0, 0, 0], [0, 1, 0.]]))
     seqs = [dict(name=f"s{n}", split="train", rotmats=np.broadcast_to(np.eye(3), (n, 2, 3, 3)),
                  root_translation=np.zeros((n, 3))) for n in (6, 10)]
     path = write_store(tmp_path / "st", name="t", skeleton=sk, fps=30, sequences=seqs, source="t")
     with caplog.at_level(logging.WARNING):
-        make_train_dataset(path, "train", window=16, batch_size=2, seed=0)
+        make_train_dataset(Config(data=DataConfig(window=16)), path, "train", batch_size=2, seed=0)
     assert "shorter than the window (longest 10 < 16 frames)" in caplog.text
     assert "50%" in caplog.text  # (10 + 6 padded frames of 32) / 2 windows: 50% padding
     caplog.clear()
     with caplog.at_level(logging.WARNING):
-        make_train_dataset(path, "train", window=8, batch_size=2, seed=0)
+        make_train_dataset(Config(data=DataConfig(window=8)), path, "train", batch_size=2, seed=0)
     assert "shorter than the window" not in caplog.text
 
 

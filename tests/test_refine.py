@@ -58,7 +58,8 @@ class _Identity:
     own steps are what is tested."""
     def __call__(self, inputs, mask):
         import jax.numpy as jnp
-        from posebert_jax.models.posebert import fill_nearest_visible, identity_sixd
+        from posebert_jax.models.heads import identity_sixd
+        from posebert_jax.models.signal import fill_nearest_visible
         from posebert_jax.maths.rotations import sixd_to_rotmat
         B, T, D = inputs.shape
         x = fill_nearest_visible(jnp.asarray(inputs), jnp.asarray(mask) > 0.5, identity_sixd(D // 6))

@@ -1,5 +1,6 @@
 """Tests for posebert_jax.data.store: round trip, memory mapping, atomic rewrite, corruption errors."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -114,6 +115,8 @@ def test_failed_swap_restores_old_store(tmp_path, monkeypatch):
     calls = []
 
     def flaky(src, dst):
+        if not Path(src).is_dir():  # a file's atomic write inside the new store
+            return real(src, dst)
         calls.append((src, dst))
         if len(calls) == 2:  # old moved aside, then renaming the new one in fails
             raise OSError("rename failed")

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from posebert_jax.models.posebert import build_model
+from posebert_jax.models.build import build_model
 from posebert_jax.config.sections import PoseBERTConfig
 from posebert_jax.inference.streaming import StreamingRefiner
 

@@ -8,7 +8,7 @@ import pytest
 from motion_fixtures import TINY_SKELETON, smooth_motion, write_tiny_store
 from scipy.spatial.transform import Rotation
 
-from posebert_jax.evaluation import tasks
+from posebert_jax.evaluation import inbetween, tasks
 from posebert_jax.evaluation.evaluate import (SequenceModel, TaskSpec, evaluate_sequences, make_task_input,
                                    random_drop_mask)
 from posebert_jax.maths.np_rotations import rotmat_to_sixd, sixd_to_rotmat
@@ -171,7 +171,7 @@ def test_future_posebert_only_where_the_window_fits(motion):
 def test_canonicalised_window_is_centred_and_faces_plus_x():
     rot, root = constant_velocity_motion(70, seed=3)
     r, t = rot[None], root[None]
-    cr, ct = tasks.canonicalise_windows(r, t, TINY_SKELETON, n_past=10)
+    cr, ct = inbetween.canonicalise_windows(r, t, TINY_SKELETON, n_past=10)
     fwd = cr[0, 9, 0] @ np.array([0.0, 1.0, 0.0])
     horiz = fwd[[0, 2]] / np.linalg.norm(fwd[[0, 2]])
     np.testing.assert_allclose(horiz, [1.0, 0.0], atol=1e-6)
@@ -186,7 +186,7 @@ def test_canonicalised_window_is_centred_and_faces_plus_x():
 def test_inbetween_interpolation_exact_on_a_slerp_motion_and_schema():
     rot, root = constant_velocity_motion(150, seed=2)   # geodesic per joint + linear root
     train = [constant_velocity_motion(120, seed=s) for s in (5, 6)]
-    res = tasks.inbetween([rot], [root], [a for a, _ in train], [b for _, b in train],
+    res = inbetween.inbetween([rot], [root], [a for a, _ in train], [b for _, b in train],
                           TINY_SKELETON, None, lengths=(5, 15, 30))
     assert res["windows"] == 3                          # starts 0, 40, 80 (+65 < 150)
     assert [r["length"] for r in res["rows"]] == [5, 15, 30]
@@ -202,10 +202,10 @@ def test_inbetween_posebert_rows_where_the_window_fits():
     rot, root = constant_velocity_motion(100, seed=2)
     train = constant_velocity_motion(120, seed=5)
     # the oracle sees the canonicalised windows: compute them the same way
-    w, t = tasks.lafan_windows([rot], [root], 65, 40)
-    cw, _ = tasks.canonicalise_windows(w, t, TINY_SKELETON)
+    w, t = inbetween.lafan_windows([rot], [root], 65, 40)
+    cw, _ = inbetween.canonicalise_windows(w, t, TINY_SKELETON)
     model = SequenceModel(oracle_model(cw), 30)         # 10 + 15 + 1 fits, 10 + 30 + 1 does not
-    res = tasks.inbetween([rot], [root], [train[0]], [train[1]], TINY_SKELETON, model,
+    res = inbetween.inbetween([rot], [root], [train[0]], [train[1]], TINY_SKELETON, model,
                           lengths=(5, 15, 30))
     pb = [r["posebert"] for r in res["rows"]]
     assert pb[2] is None and res["not_measurable"] == [30]
@@ -214,7 +214,7 @@ def test_inbetween_posebert_rows_where_the_window_fits():
 
 def test_lafan_position_stats_shapes():
     train = [constant_velocity_motion(120, seed=s) for s in (5, 6)]
-    mean, std = tasks.lafan_position_stats([a for a, _ in train], [b for _, b in train],
+    mean, std = inbetween.lafan_position_stats([a for a, _ in train], [b for _, b in train],
                                            TINY_SKELETON)
     assert mean.shape == std.shape == (J, 3) and np.all(std > 0)
 

@@ -11,7 +11,8 @@ from motion_fixtures import write_tiny_store
 from posebert_jax.training.checkpoint import CheckpointError
 from posebert_jax.config.loading import apply_overrides, load_config
 from posebert_jax.data.store import MotionStore
-from posebert_jax.training.train import Trainer, pose_loss, train_and_evaluate
+from posebert_jax.training.step import pose_loss
+from posebert_jax.training.train import Trainer, train_and_evaluate
 from posebert_jax.data.derived import resolve_model_config
 
 
@@ -60,8 +61,7 @@ def test_train_steps_reduce_loss_on_a_fixed_batch(store_path):
     store = MotionStore.open(store_path)
     trainer = Trainer(cfg, resolve_model_config(cfg, store))
     from posebert_jax.data import pipeline as data_lib
-    ds = data_lib.make_train_dataset(store, "train", window=8, batch_size=8, seed=0,
-                                     data_cfg=cfg.data, mask_cfg=cfg.mask, aug_cfg=cfg.augment)
+    ds = data_lib.make_train_dataset(cfg, store, "train", batch_size=8, seed=0)
     batch = {k: jnp.asarray(v) for k, v in next(iter(ds)).items()}
     state = trainer.init_state()
     params, opt = state.params, state.opt_state

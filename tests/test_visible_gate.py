@@ -1,4 +1,4 @@
-"""PoseBERTConfig.visible_gate (model.gate_visible, model.channel_roughness): clean visible frames
+"""PoseBERTConfig.visible_gate (heads.gate_visible, signal.channel_roughness): clean visible frames
 pass through. Checked against NumPy formulas written here and against the same model without
 the gate (the gate is the only difference: it draws no random numbers at init)."""
 import jax
@@ -8,7 +8,10 @@ import pytest
 from flax import nnx
 
 from posebert_jax.config.presets import model_preset
-from posebert_jax.models.posebert import PoseBERT, build_model, channel_roughness, gate_visible
+from posebert_jax.models.build import build_model
+from posebert_jax.models.heads import gate_visible
+from posebert_jax.models.posebert import PoseBERT
+from posebert_jax.models.signal import channel_roughness
 from posebert_jax.config.sections import PoseBERTConfig
 from posebert_jax.maths.np_rotations import rotmat_to_sixd, rotvec_to_rotmat
 

@@ -15,8 +15,9 @@ from train_fixtures import rows, shared_trainer, store_path, tiny_cfg, trainer_c
 import posebert_jax.training.checkpoint as ckpt_mod
 import posebert_jax.training.workdir as workdir_mod
 from posebert_jax.training.train import train_and_evaluate
-from posebert_jax.training.workdir import (MetricsLog, WorkdirBusy, WorkdirLock, read_json, read_metrics,
-                                  truncate_metrics)
+from posebert_jax.common.files import read_json
+from posebert_jax.training.workdir import (MetricsLog, WorkdirBusy, WorkdirLock, read_metrics,
+                                           truncate_metrics)
 
 
 def test_a_second_run_on_a_locked_work_dir_is_refused_naming_the_holder(store_path, tmp_path,

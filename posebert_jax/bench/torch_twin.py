@@ -139,7 +139,7 @@ def _fill(torch, values, visible, fallback, kind):
 
 
 def _extrapolate(torch, values, visible, lam):
-    """model.extrapolate_ends: frames past the last / before the first visible frame move on by
+    """models.signal.extrapolate_ends: frames past the last / before the first visible frame move on by
     the damped end step."""
     B, T, C = values.shape
     t = torch.arange(T, dtype=values.dtype)[None].expand(B, -1)
@@ -165,7 +165,7 @@ def TorchPoseBERT(cfg):
     torch = _torch()
     nn = torch.nn
     _, _, Block, Regressor = _build_module_classes()
-    if cfg.predict_translation or getattr(cfg, "arch", "posebert") != "posebert":
+    if cfg.predict_translation or cfg.arch != "posebert":
         raise ValueError(f"{_FILE}: the twin covers PoseBERT without the translation branch")
 
     class Twin(nn.Module):
@@ -220,7 +220,7 @@ def TorchPoseBERT(cfg):
             if cfg.pos_encoding == "learned":
                 x = x + self.pos_embedding[:, :T]
             elif cfg.pos_encoding == "sine":
-                from posebert_jax.models.posebert import sine_positional_encoding
+                from posebert_jax.models.signal import sine_positional_encoding
                 x = x + torch.as_tensor(sine_positional_encoding(T, cfg.dim))[None]
             rough = None
             if cfg.noise_conditioning:
@@ -326,11 +326,9 @@ class TorchTrainStep:
             load_jax_params(self.model, params)
         self.model.train()
         o, t = cfg.optim, cfg.train
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=o.lr, betas=(o.b1, o.b2),
-                                    weight_decay=0.0, fused=True)
-        if o.weight_decay:
-            self.opt = torch.optim.AdamW(self.model.parameters(), lr=o.lr, betas=(o.b1, o.b2),
-                                         weight_decay=o.weight_decay, fused=True)
+        adam = torch.optim.AdamW if o.weight_decay else torch.optim.Adam  # optax.adamw / adam
+        self.opt = adam(self.model.parameters(), lr=o.lr, betas=(o.b1, o.b2),
+                        weight_decay=o.weight_decay, fused=True)
         self.clip = o.clip_norm
         self.cfg = cfg
         self.precision = precision
@@ -344,7 +342,7 @@ class TorchTrainStep:
         self.n = 0
 
     def lr(self, step: int) -> float:
-        """The optax schedule of `train.make_optimizer`, in closed form."""
+        """The optax schedule of `training.step.make_optimizer`, in closed form."""
         o = self.cfg.optim
         w = o.warmup_steps
         if w and step < w:

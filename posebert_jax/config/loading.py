@@ -1,4 +1,5 @@
-"""One run's configuration: frozen dataclasses in sections, presets, `--set key=value` overrides.
+"""Loading one run's configuration (the sections are `config.sections`): a preset, a config
+file or a saved config.json, then `--set key=value` overrides.
 
     cfg = load_config("lafan")                                  # a preset name ...
     cfg = load_config("my_exp.py")                              # ... a file with get_config()
@@ -15,21 +16,17 @@ import ast
 import dataclasses
 import importlib.util
 import json
-import math
 import traceback
 import types
 import typing
 from pathlib import Path
 from typing import Any
 
+from posebert_jax.common.files import write_json
 from posebert_jax.config.errors import ConfigError
 from posebert_jax.config.presets import get_config as preset_config
 from posebert_jax.config.presets import names as preset_names
 from posebert_jax.config.sections import Config
-
-
-# The registry is the configs/ package (one file per preset); this is its list at import time.
-PRESETS = preset_names()
 
 
 # ----------------------------------------------------------------------- dict <-> dataclass
@@ -42,8 +39,22 @@ def _hints(cls) -> dict:
     return typing.get_type_hints(cls)
 
 
-def _coerce(value: Any, tp: Any, where: str) -> Any:
-    """Checks and converts one value to the annotated type `tp` (or raises ConfigError)."""
+def _describe(tp: Any) -> str:
+    """What a value of annotation `tp` must be, in the words of the error messages."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in typing.get_args(tp))
+    if origin is typing.Literal:
+        return f"one of {typing.get_args(tp)}"
+    if origin in (tuple, list):
+        return "a sequence"
+    return {float: "a number", int: "an integer", bool: "true or false", str: "a string",
+            type(None): "None"}.get(tp, getattr(tp, "__name__", str(tp)))
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Checks and converts one value to the annotated type `tp` (or raises ConfigError naming the
+    dotted `key`): JSON and `--set` give lists for tuples and ints for floats."""
     origin = typing.get_origin(tp)
     if tp is Any:
         return value
@@ -55,61 +66,70 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             if a is type(None):
                 continue
             try:
-                return _coerce(value, a, where)
+                return _coerce(value, a, key)
             except ConfigError:
                 pass
-        raise ConfigError(f"{where}: {value!r} does not fit {tp}")
+        raise ConfigError(f"{key} must be {_describe(tp)}, got {value!r}")
     if origin is typing.Literal:
         if value not in typing.get_args(tp):
-            raise ConfigError(f"{where}: {value!r} is not one of {typing.get_args(tp)}")
+            raise ConfigError(f"{key} must be one of {typing.get_args(tp)}, got {value!r}")
         return value
     if origin in (tuple, list):
         if not isinstance(value, (tuple, list)):
-            raise ConfigError(f"{where}: expected a sequence, got {value!r}")
+            raise ConfigError(f"{key} must be a sequence, got {value!r}")
         args = typing.get_args(tp)
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(args) != len(value):
-                raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
-            return tuple(_coerce(v, a, where) for v, a in zip(value, args))
+                raise ConfigError(f"{key} must have {len(args)} values, got {len(value)}")
+            return tuple(_coerce(v, a, key) for v, a in zip(value, args))
         inner = args[0] if args else Any
-        seq = [_coerce(v, inner, where) for v in value]
+        seq = [_coerce(v, inner, key) for v in value]
         return tuple(seq) if origin is tuple else seq
     if dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
         if not isinstance(value, dict):
-            raise ConfigError(f"{where}: expected a mapping for {tp.__name__}, got {value!r}")
-        return from_dict(tp, value, where)
+            raise ConfigError(f"{key} must be a mapping for {tp.__name__}, got {value!r}")
+        return _build(tp, value, key)
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
+            raise ConfigError(f"{key} must be a number, got {value!r}")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer())):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+            raise ConfigError(f"{key} must be an integer, got {value!r}")
         return int(value)
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+            raise ConfigError(f"{key} must be true or false, got {value!r}")
         return value
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
+            raise ConfigError(f"{key} must be a string, got {value!r}")
         return value
     return value
 
 
-def from_dict(cls, d: dict, where: str = "config"):
-    """Builds dataclass `cls` from a nested dict; unknown keys are an error."""
+def _build(cls, d: dict, prefix: str):
+    """Dataclass `cls` from a nested dict whose keys sit under the dotted `prefix` ("" for the
+    whole Config); the sections' own ValueErrors pass through (they name section.field)."""
     hints = _hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - names
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = set(d) - set(names)
     if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; valid keys: {sorted(names)}")
-    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in d.items()}
+        raise ConfigError(f"{prefix or 'config'} has unknown key(s) {sorted(unknown)}; valid "
+                          f"keys: {sorted(names)}")
+    return cls(**{k: _coerce(v, hints[k], f"{prefix}.{k}" if prefix else k) for k, v in d.items()})
+
+
+def from_dict(cls, d: dict, where: str = "config"):
+    """Builds dataclass `cls` (Config or one section) from a nested dict; unknown keys, values of
+    the wrong type and values a section refuses are a ConfigError that starts with `where` (the
+    file it came from)."""
+    prefix = "" if cls is Config else cls.section_name
     try:
-        return cls(**kwargs)
-    except (TypeError, ValueError) as e:
+        return _build(cls, d, prefix)
+    except (TypeError, ValueError) as e:  # ConfigError included: one prefix, the source
         raise ConfigError(f"{where}: {e}") from e
 
 
@@ -126,25 +146,32 @@ def _parse_value(text: str) -> Any:
         return text  # a bare word is a string
 
 
-def set_value(cfg, dotted: str, value: Any, where: str = "config"):
-    """Returns a copy of the dataclass tree `cfg` with `dotted` (e.g. "optim.lr") set."""
+def set_value(cfg, dotted: str, value: Any, where: str = ""):
+    """Returns a copy of the dataclass tree `cfg` with `dotted` (e.g. "optim.lr") set; `where`
+    is the dotted path of `cfg` itself ("" for the whole Config)."""
     head, _, rest = dotted.partition(".")
+    key = f"{where}.{head}" if where else head
+    full = f"{where}.{dotted}" if where else dotted
     names = [f.name for f in dataclasses.fields(cfg)]
     if head not in names:
-        raise ConfigError(f"unknown config key {where}.{head!s}; valid keys here: {names}")
+        raise ConfigError(f"unknown config key {key}; valid keys here: {names}")
     current = getattr(cfg, head)
     if rest:
         if not dataclasses.is_dataclass(current):
-            raise ConfigError(f"{where}.{head} is a value, not a section: cannot set {dotted!r}")
-        new = set_value(current, rest, value, f"{where}.{head}")
+            raise ConfigError(f"{key} is a value, not a section: cannot set {dotted!r}")
+        new = set_value(current, rest, value, key)
     else:
         if dataclasses.is_dataclass(current):
-            raise ConfigError(f"{where}.{head} is a section; set one of its keys, e.g. {head}.<key>=...")
-        new = _coerce(value, _hints(type(cfg))[head], f"{where}.{head}")
+            raise ConfigError(f"{key} is a section; set one of its keys, e.g. {head}.<key>=...")
+        new = _coerce(value, _hints(type(cfg))[head], key)
     try:
         return dataclasses.replace(cfg, **{head: new})
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"{where}.{dotted}={value!r}: {e}") from e
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as e:  # the check may name another field than the one set
+        said = str(e)
+        raise ConfigError(said if said.startswith(f"{full} ") else
+                          f"{said} (setting {full}={value!r})") from e
 
 
 def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Config:
@@ -204,5 +231,4 @@ def _where_in(path: Path, e: BaseException) -> str:
 
 def save_config(cfg: Config, path: str | Path) -> None:
     """Writes the resolved config as JSON, atomically (a kill leaves the old file or the new)."""
-    from posebert_jax.common.files import write_json
     write_json(path, to_dict(cfg))

@@ -1,44 +1,135 @@
 """Every section of a run's configuration, in one place: frozen dataclasses that check their own
-values in `__post_init__` (a bad value raises ValueError naming the field; `config.loading` turns
-it into a ConfigError naming the key). NumPy only, so the data side and grain workers import it.
+values in `__post_init__`. NumPy only, so the data side and grain workers import it.
 
     Config(model=PoseBERTConfig, data=DataConfig, mask=MaskConfig, augment=AugmentConfig,
            optim=OptimConfig, train=TrainConfig, ckpt=CkptConfig, name)
+
+One validation style for all of them: each field's annotation is its type check (`Literal[...]`
+for the enumerations, `int`, `float` (finite), `bool`, `str`, a section, or `X | None`), run by
+`check_types` before the section's own range and consistency checks; every refusal is a
+ValueError "section.field <problem>, got <value>" (`config.loading` turns it into a ConfigError
+naming the file or the override).
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-from typing import Any, Literal, Mapping
+import types
+import typing
+from typing import Any, ClassVar, Literal, Mapping
 
 import numpy as np
 
-_FILE = "posebert_jax/config/sections.py"
 # The virtual camera of the camera-centric variant (focal length in pixels, image (W, H)).
 DEFAULT_FOCAL = 1500.0
 DEFAULT_IMAGE_SIZE = (1024, 1024)
 
-_POS_ENCODINGS = ("learned", "sine", "none")
-_INIT_FROM = ("mean", "input")
-_INIT_FILLS = ("nearest", "linear")
-_DTYPES = ("float32", "bfloat16", "float16")
-_ARCHS = ("posebert", "bigru")
+# The model fields that follow from the data store (`data.derived.resolve_model_config`).
+DERIVED_FIELDS = ("input_dim", "num_joints", "mean_pose")
+
+Representation = Literal["rotations", "keypoints3d", "keypoints3d+2d"]
+REPRESENTATIONS = typing.get_args(Representation)
+UpAxis = Literal["x", "y", "z"]
+AXES = {a: i for i, a in enumerate(typing.get_args(UpAxis))}
 
 
+# --------------------------------------------------------------------------------- validation
 def _is_int(v) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
 
 
-def _check_positive(section, *names):
+def _is_finite_number(v) -> bool:
+    return (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+            and math.isfinite(v))
+
+
+def _is_bool(v) -> bool:
+    return isinstance(v, (bool, np.bool_))
+
+
+# annotation -> (what the message says it must be, the test)
+_SCALARS = {int: ("an integer", _is_int), float: ("a finite number", _is_finite_number),
+            bool: ("true or false", _is_bool), str: ("a string", lambda v: isinstance(v, str))}
+
+
+def _fail(section, name: str, problem: str, *, shown: str | None = None):
+    """Raises the one message form: 'section.field <problem>, got <value>' (`shown` replaces the
+    value's repr where that would be long or beside the point)."""
+    got = repr(getattr(section, name)) if shown is None else shown
+    raise ValueError(f"{section.section_name}.{name} {problem}, got {got}")
+
+
+def _type_problem(value, tp) -> str | None:
+    """What `value` must be to fit annotation `tp` (None when it fits, or when `tp` is a sequence
+    type, which its section checks itself)."""
+    union = typing.get_origin(tp) in (typing.Union, types.UnionType)
+    arms = typing.get_args(tp) if union else (tp,)
+    optional = type(None) in arms
+    if value is None and optional:
+        return None
+    wants = []
+    for arm in arms:
+        if arm is type(None):
+            continue
+        if typing.get_origin(arm) is Literal:
+            if any(isinstance(value, type(a)) and value == a for a in typing.get_args(arm)):
+                return None
+            wants.append(f"one of {typing.get_args(arm)}")
+        elif arm in _SCALARS:
+            what, fits = _SCALARS[arm]
+            if fits(value):
+                return None
+            wants.append(what)
+        elif dataclasses.is_dataclass(arm):
+            if isinstance(value, arm):
+                return None
+            wants.append(f"a {arm.__name__}")
+        else:
+            return None
+    return "must be " + " or ".join(wants + (["None"] if optional else []))
+
+
+@functools.cache
+def _hints(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def check_types(section) -> None:
+    """Every field of `section` against its annotation (the sections' first check)."""
+    hints = _hints(type(section))
+    for f in dataclasses.fields(section):
+        problem = _type_problem(getattr(section, f.name), hints[f.name])
+        if problem:
+            _fail(section, f.name, problem)
+
+
+def _positive(section, *names):
     for n in names:
         if getattr(section, n) <= 0:
-            raise ValueError(f"{n} must be > 0, got {getattr(section, n)!r}")
+            _fail(section, n, "must be > 0")
 
 
-def _check_non_negative(section, *names):
+def _non_negative(section, *names):
     for n in names:
         if getattr(section, n) < 0:
-            raise ValueError(f"{n} must be >= 0, got {getattr(section, n)!r}")
+            _fail(section, n, "must be >= 0")
+
+
+def _fraction(section, *names, below_one: bool = False):
+    """Each field in [0, 1] (or [0, 1) with below_one)."""
+    for n in names:
+        v = getattr(section, n)
+        if not (0.0 <= v < 1.0 if below_one else 0.0 <= v <= 1.0):
+            _fail(section, n, "must be in [0, 1)" if below_one else "must be in [0, 1]")
+
+
+def _ordered(section, *names):
+    """getattr(section, names[0]) <= names[1] <= ...; the first field out of order is named."""
+    for lo, hi in zip(names, names[1:]):
+        if getattr(section, lo) > getattr(section, hi):
+            _fail(section, lo, f"must be <= {section.section_name}.{hi}="
+                               f"{getattr(section, hi)!r}")
 
 
 # -------------------------------------------------------------------------------------- model
@@ -46,10 +137,16 @@ def _check_non_negative(section, *names):
 class PoseBERTConfig:
     """Hyper-parameters of one PoseBERT. Frozen and hashable (it is static model structure).
 
-    input_dim: per-frame input size (6*J for rotations, 3K+6 for keypoints, +2K with 2D).
+    Derived from the data store (`DERIVED_FIELDS`; `data.derived.resolve_model_config` fills
+    them before training, and refuses a value set by hand that disagrees with the store):
+    input_dim: per-frame input size (6*J for rotations, 3J+6 for keypoints, +2J with 2D).
     num_joints: J, output joints; the model outputs J*6 (6D) and (J, 3, 3) rotations.
-        (Defaults 144 / 24 = SMPL, so PoseBERTConfig() is the `smpl` preset; the train code
-        replaces both with the data's sizes.)
+        (Defaults 144 / 24 = SMPL, so PoseBERTConfig() is the `smpl` preset.)
+    mean_pose: (J*6,) 6D starting pose; None -> the mean pose of the store's training frames
+        (identity rotations when the model is built without a store). A given one of the right
+        size is kept.
+
+    Set by the user:
     dim, depth, num_heads, head_dim, mlp_dim: D, L, heads, per-head size, feed-forward hidden
         (also the regressor's hidden size, as in the official code).
     dropout: rate for every dropout site (attention output, feed-forward, regressor hidden).
@@ -69,8 +166,7 @@ class PoseBERTConfig:
         past the end e gets y[e] + lam (1 - lam^s) / (1 - lam) (y[e] - y[e -/+ 1]), after the
         fill and the start filter, so a missing future starts moving the way the motion went
         (damped: it stops after ~1 / (1 - lam) frames' worth of the last step) instead of
-        freezing; 0 = off (the end frame held). 0.8 scored 62.7 mm against 73.0 for constant
-        velocity and 85.6 for the held frame at 5 frames ahead on clean LAFAN1 test windows.
+        freezing; 0 = off (the end frame held).
     start_filter: K > 0 (odd) adds a learnable temporal filter of K taps over the (filled)
         starting pose, weights = softmax of K learned logits shared by all channels, initialised
         to ~the identity (centre weight ~0.96). It gives the model a direct, cheap path to linear
@@ -86,18 +182,18 @@ class PoseBERTConfig:
         untouched, with one gate per window g = sigmoid(s * (r - c)), r = `channel_roughness` of
         the visible input (mean over channels of the log mean squared second difference, which
         separates fast clean motion from noise better than the mean over channels), learned
-        (s, c) = (2, -7) at init (g < 0.1 for clean LAFAN1 windows, > 0.95 at 0.05 rad noise);
-        g = 1 where the window has no run of three visible frames (no evidence either way). With
-        g = 0 a visible frame's output is its input exactly; the model need not spend steps
-        learning the identity on clean frames (the fill task).
+        (s, c) = (2, -7) at init, so the gate starts nearly shut on clean motion and open on
+        noisy input; g = 1 where the window has no run of three visible frames (no evidence
+        either way). With g = 0 a visible frame's output is its input exactly, so the model need
+        not spend steps learning the identity on clean frames (the fill task).
     predict_translation: also regress (x2d, y2d, nearness) of the root, own regressor.
-    mean_pose: (J*6,) 6D starting pose; None -> identity rotation per joint.
     mean_transl: (3,) starting (x2d, y2d, nearness); None -> zeros (image centre, z = 1).
     dtype: compute dtype of the Linear/LayerNorm layers ("bfloat16" for mixed precision);
         parameters, the pose estimate and the outputs stay float32.
     arch: "posebert" (the transformer) or "bigru" (the paper's bidirectional-GRU baseline,
         `bigru.BiGRU`, same contract and fields); `build_model` picks the class.
     """
+    section_name: ClassVar[str] = "model"
 
     input_dim: int = 24 * 6
     num_joints: int = 24
@@ -108,12 +204,12 @@ class PoseBERTConfig:
     mlp_dim: int = 512
     dropout: float = 0.1
     max_len: int = 1024
-    pos_encoding: str = "learned"
+    pos_encoding: Literal["learned", "sine", "none"] = "learned"
     share_regressor: bool = True
     regressor_iters: int = 1
     regressor_at_end: bool = False
-    init_from: str = "mean"
-    init_fill: str = "nearest"
+    init_from: Literal["mean", "input"] = "mean"
+    init_fill: Literal["nearest", "linear"] = "nearest"
     extrapolate: float = 0.0
     start_filter: int = 0
     start_filter_gate: bool = False
@@ -122,49 +218,28 @@ class PoseBERTConfig:
     predict_translation: bool = False
     mean_pose: tuple[float, ...] | None = None
     mean_transl: tuple[float, ...] | None = None
-    dtype: str = "float32"
-    arch: str = "posebert"
+    dtype: Literal["float32", "bfloat16", "float16"] = "float32"
+    arch: Literal["posebert", "bigru"] = "posebert"
 
     def __post_init__(self):
-        def bad(msg):
-            raise ValueError(f"{_FILE}: PoseBERTConfig: {msg}")
-
-        for name in ("input_dim", "num_joints", "dim", "depth", "num_heads", "head_dim",
-                     "mlp_dim", "max_len", "regressor_iters"):
-            v = getattr(self, name)
-            if not _is_int(v) or v < 1:
-                bad(f"{name} must be a positive integer, got {v!r}")
-        for name in ("share_regressor", "regressor_at_end", "predict_translation"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                bad(f"{name} must be a bool, got {getattr(self, name)!r}")
-        if not isinstance(self.dropout, (int, float)) or not 0.0 <= float(self.dropout) < 1.0:
-            bad(f"dropout must be in [0, 1), got {self.dropout!r}")
-        if self.pos_encoding not in _POS_ENCODINGS:
-            bad(f"pos_encoding must be one of {_POS_ENCODINGS}, got {self.pos_encoding!r}")
+        check_types(self)
+        _positive(self, "input_dim", "num_joints", "dim", "depth", "num_heads", "head_dim",
+                  "mlp_dim", "max_len", "regressor_iters")
+        _fraction(self, "dropout", "extrapolate", below_one=True)
         if self.pos_encoding == "sine" and self.dim % 2:
-            bad(f"pos_encoding='sine' needs an even dim, got {self.dim}")
-        if self.init_from not in _INIT_FROM:
-            bad(f"init_from must be one of {_INIT_FROM}, got {self.init_from!r}")
-        if self.init_fill not in _INIT_FILLS:
-            bad(f"init_fill must be one of {_INIT_FILLS}, got {self.init_fill!r}")
-        if not _is_int(self.start_filter) or self.start_filter < 0 or (
-                self.start_filter and self.start_filter % 2 == 0):
-            bad(f"start_filter must be 0 or an odd number of taps, got {self.start_filter!r}")
-        if not isinstance(self.extrapolate, (int, float)) or not 0.0 <= float(self.extrapolate) < 1.0:
-            bad(f"extrapolate must be a damping in [0, 1), got {self.extrapolate!r}")
+            _fail(self, "dim", "must be even for pos_encoding='sine'")
+        if self.start_filter < 0 or (self.start_filter and self.start_filter % 2 == 0):
+            _fail(self, "start_filter", "must be 0 or an odd number of taps")
+        # These three read the input's own rotations.
         if self.extrapolate and self.init_from != "input":
-            bad(f"extrapolate moves the input's end frames: it needs init_from='input', got "
-                f"{self.init_from!r}")
+            _fail(self, "extrapolate", "(moving the input's end frames) needs init_from='input'",
+                  shown=f"init_from={self.init_from!r}")
         if self.visible_gate and self.init_from != "input":
-            bad(f"visible_gate passes visible frames' inputs through: it needs init_from='input', "
-                f"got {self.init_from!r}")
+            _fail(self, "visible_gate", "(passing visible frames' inputs through) needs "
+                  "init_from='input'", shown=f"init_from={self.init_from!r}")
         if self.init_from == "input" and self.input_dim < 6 * self.num_joints:
-            bad(f"init_from='input' starts from inputs[..., :6*num_joints] (a rotation input), "
-                f"but input_dim={self.input_dim} < 6*num_joints={6 * self.num_joints}")
-        if self.dtype not in _DTYPES:
-            bad(f"dtype must be one of {_DTYPES}, got {self.dtype!r}")
-        if self.arch not in _ARCHS:
-            bad(f"arch must be one of {_ARCHS}, got {self.arch!r}")
+            _fail(self, "input_dim", f"must be >= 6*num_joints={6 * self.num_joints} for "
+                  f"init_from='input' (a rotation input, started from inputs[..., :6*num_joints])")
         # JSON round trips give lists; store tuples of floats so the config stays hashable.
         for name, size in (("mean_pose", 6 * self.num_joints), ("mean_transl", 3)):
             v = getattr(self, name)
@@ -173,11 +248,13 @@ class PoseBERTConfig:
             try:
                 arr = np.asarray(v, dtype=np.float64).reshape(-1)
             except (TypeError, ValueError):
-                bad(f"{name} must be a sequence of numbers, got {type(v).__name__}")
+                _fail(self, name, "must be a sequence of numbers", shown=type(v).__name__)
             if arr.size != size:
-                bad(f"{name} must have {size} entries, got {arr.size}")
+                _fail(self, name, f"must have {size} entries", shown=f"{arr.size}")
             if not np.all(np.isfinite(arr)):
-                bad(f"{name} has non-finite entries")
+                _fail(self, name, "must be finite",
+                      shown=f"{arr[~np.isfinite(arr)][0]} at entry "
+                            f"{int(np.flatnonzero(~np.isfinite(arr))[0])}")
             object.__setattr__(self, name, tuple(float(a) for a in arr))
 
     @property
@@ -196,17 +273,14 @@ class PoseBERTConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "PoseBERTConfig":
         """Inverse of to_dict; unknown keys are an error (a typo must not pass silently)."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(d) - set(names))
         if unknown:
-            raise ValueError(f"{_FILE}: PoseBERTConfig: unknown keys {unknown}")
+            raise ValueError(f"{cls.section_name} has unknown keys {unknown}; valid keys: {names}")
         return cls(**dict(d))
 
 
 # --------------------------------------------------------------------------------------- data
-REPRESENTATIONS = ("rotations", "keypoints3d", "keypoints3d+2d")
-
-
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     """Where the windows come from and what the model sees.
@@ -218,10 +292,12 @@ class DataConfig:
     camera: the camera-centric variant (windows placed in front of a camera, ``target_transl`` in
     the batch); None = on exactly for representation "keypoints3d+2d".
     """
+    section_name: ClassVar[str] = "data"
+
     store: str = ""
     train_split: str | tuple[str, ...] = "train"
     window: int = 16
-    representation: Literal["rotations", "keypoints3d", "keypoints3d+2d"] = "rotations"
+    representation: Representation = "rotations"
     stride: int = 1                       # window start stride within a sequence
     frame_step: int = 1                   # the model sees every k-th frame: store fps / k (the
                                           # paper's fps ablation; evaluation runs the k phases)
@@ -236,12 +312,8 @@ class DataConfig:
     prefetch_batches: int = 4             # batches buffered ahead (per process; 0 = none)
 
     def __post_init__(self):
-        if self.representation not in REPRESENTATIONS:
-            raise ValueError(f"DataConfig.representation must be one of {REPRESENTATIONS}, got "
-                             f"{self.representation!r}")
-        if self.window < 1 or self.stride < 1 or self.frame_step < 1:
-            raise ValueError(f"DataConfig: window, stride and frame_step must be >= 1, got "
-                             f"{self.window}, {self.stride}, {self.frame_step}")
+        check_types(self)
+        _positive(self, "window", "stride", "frame_step")
 
     @property
     def use_camera(self) -> bool:
@@ -257,6 +329,8 @@ class MaskConfig:
     ~12.5 % on average; 0.05 rad axis-angle noise; 10 % of the frames replaced by poses of another
     sequence of the batch); random-joint perturbation and keypoint noise off.
     """
+    section_name: ClassVar[str] = "mask"
+
     mask: bool = True
     mask_lower: float = 0.0          # fraction of the (valid) frames masked: U[lower, upper]
     mask_upper: float = 0.25
@@ -292,32 +366,19 @@ class MaskConfig:
     keypoint_noise_std: float = 0.01  # metres, Gaussian on every keypoint coordinate
 
     def __post_init__(self):
-        if not 0.0 <= self.mask_lower <= self.mask_upper <= 1.0:
-            raise ValueError(f"MaskConfig: need 0 <= mask_lower <= mask_upper <= 1, got "
-                             f"{self.mask_lower}, {self.mask_upper}")
-        if not 1 <= self.transition_min <= self.transition_max or self.transition_context < 1:
-            raise ValueError(f"MaskConfig: need transition_context >= 1 and 1 <= transition_min "
-                             f"<= transition_max, got {self.transition_context}, "
-                             f"{self.transition_min}, {self.transition_max}")
-        if not 1 <= self.block_min <= self.block_max:
-            raise ValueError(f"MaskConfig: need 1 <= block_min <= block_max, got "
-                             f"{self.block_min}, {self.block_max}")
-        for f in ("random_pose_fraction", "joint_perturb_fraction", "noise_prob", "tail_prob",
-                  "transition_prob"):
-            if not 0.0 <= getattr(self, f) <= 1.0:
-                raise ValueError(f"MaskConfig.{f} must be in [0, 1], got {getattr(self, f)}")
-        for f in ("noise_std", "noise_std_min", "joint_perturb_std", "keypoint_noise_std"):
-            if getattr(self, f) < 0:
-                raise ValueError(f"MaskConfig.{f} must be >= 0, got {getattr(self, f)}")
-        if self.noise_std_min > self.noise_std:
-            raise ValueError(f"MaskConfig: need noise_std_min <= noise_std, got "
-                             f"{self.noise_std_min} > {self.noise_std}")
+        check_types(self)
+        _fraction(self, "mask_lower", "mask_upper", "random_pose_fraction",
+                  "joint_perturb_fraction", "noise_prob", "tail_prob", "transition_prob")
+        _ordered(self, "mask_lower", "mask_upper")
+        _positive(self, "transition_context", "transition_min", "block_min")
+        _ordered(self, "transition_min", "transition_max")
+        _ordered(self, "block_min", "block_max")
+        _non_negative(self, "noise_std", "noise_std_min", "joint_perturb_std",
+                      "keypoint_noise_std")
+        _ordered(self, "noise_std_min", "noise_std")
 
 
 # ------------------------------------------------------------------------------- augmentations
-AXES = {"x": 0, "y": 1, "z": 2}
-
-
 @dataclasses.dataclass(frozen=True)
 class AugmentConfig:
     """Augmentations of the clean training windows (targets and inputs alike); each on/off.
@@ -325,7 +386,9 @@ class AugmentConfig:
     up_axis: the store's vertical axis ("x", "y" or "z"); None takes the store manifest's
       ``up_axis`` and else "y" (the LAFAN1 and BVH stores are Y-up, AMASS stores Z-up).
     """
-    up_axis: str | None = None
+    section_name: ClassVar[str] = "augment"
+
+    up_axis: UpAxis | None = None
     yaw: bool = True                     # random rotation about the vertical axis
     yaw_range_deg: float = 180.0         # angle ~ U[-range, range]
     mirror: bool = True                  # left-right mirroring with probability mirror_prob
@@ -345,17 +408,11 @@ class AugmentConfig:
     min_depth: float = 0.5               # the root never comes closer to the camera than this
 
     def __post_init__(self):
-        if self.up_axis is not None and self.up_axis not in AXES:
-            raise ValueError(f"AugmentConfig.up_axis must be 'x', 'y', 'z' or None, got {self.up_axis!r}")
-        if not 0 < self.speed_min <= self.speed_max:
-            raise ValueError(f"AugmentConfig: need 0 < speed_min <= speed_max, got "
-                             f"{self.speed_min}, {self.speed_max}")
-        if not 0 < self.min_depth <= self.depth_min <= self.depth_max:
-            raise ValueError(f"AugmentConfig: need 0 < min_depth <= depth_min <= depth_max, got "
-                             f"{self.min_depth}, {self.depth_min}, {self.depth_max}")
-        for f in ("mirror_prob", "time_warp_prob", "reverse_prob"):
-            if not 0.0 <= getattr(self, f) <= 1.0:
-                raise ValueError(f"AugmentConfig.{f} must be in [0, 1], got {getattr(self, f)}")
+        check_types(self)
+        _positive(self, "speed_min", "min_depth")
+        _ordered(self, "speed_min", "speed_max")
+        _ordered(self, "min_depth", "depth_min", "depth_max")
+        _fraction(self, "mirror_prob", "time_warp_prob", "reverse_prob")
 
     @property
     def max_speed(self) -> float:
@@ -366,27 +423,30 @@ class AugmentConfig:
 # ------------------------------------------------------------------------- optimizer, training
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
+    section_name: ClassVar[str] = "optim"
+
     lr: float = 1e-3                # Adam learning rate (the paper's)
     b1: float = 0.9
     b2: float = 0.999
     weight_decay: float = 0.0       # > 0 switches Adam to AdamW
-    schedule: str = "constant"      # "constant" | "cosine" (decays to lr * final_lr_ratio)
+    schedule: Literal["constant", "cosine"] = "constant"  # cosine decays to lr * final_lr_ratio
     warmup_steps: int = 0
     decay_steps: int = 0            # cosine horizon; 0 = train.steps
     final_lr_ratio: float = 0.05
     clip_norm: float | None = None  # global-norm gradient clipping; None = off
 
     def __post_init__(self):
-        _check_positive(self, "lr")
-        _check_non_negative(self, "warmup_steps", "decay_steps", "weight_decay")
-        if self.schedule not in ("constant", "cosine"):
-            raise ValueError(f"optim.schedule must be 'constant' or 'cosine', got {self.schedule!r}")
-        if self.clip_norm is not None and self.clip_norm <= 0:
-            raise ValueError(f"optim.clip_norm must be > 0 or None, got {self.clip_norm}")
+        check_types(self)
+        _positive(self, "lr")
+        _non_negative(self, "warmup_steps", "decay_steps", "weight_decay")
+        if self.clip_norm is not None:
+            _positive(self, "clip_norm")
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
+    section_name: ClassVar[str] = "train"
+
     steps: int = 2000
     batch_size: int = 32
     seed: int = 0                   # drives init, dropout and the data order
@@ -400,32 +460,37 @@ class TrainConfig:
     time_limit_s: float = 0.0       # stop after this many seconds of training (0 = no limit)
     num_workers: int = 0            # grain worker processes for the data pipeline
     devices: int = 0                # data-parallel devices (0 = all of every process); see parallel.py
-    precision: str = "fp32"         # "fp32" | "bf16" (bf16 matmuls, f32 master weights) | "auto"
-                                    # (bf16 only with bf16 hardware and a probe that finds it faster)
+    # "bf16": bf16 matmuls, f32 master weights; "auto": bf16 only with bf16 hardware and a probe
+    # that finds it faster
+    precision: Literal["fp32", "bf16", "auto"] = "fp32"
 
     def __post_init__(self):
-        _check_positive(self, "steps", "batch_size", "log_every")
-        if self.precision not in ("fp32", "bf16", "auto"):
-            raise ValueError(f"precision must be 'fp32', 'bf16' or 'auto', got {self.precision!r}")
-        _check_non_negative(self, "eval_every", "early_stop_patience", "time_limit_s",
-                            "num_workers", "position_weight", "translation_weight", "masked_weight",
-                            "devices")
+        check_types(self)
+        _positive(self, "steps", "batch_size", "log_every")
+        _non_negative(self, "eval_every", "early_stop_patience", "time_limit_s",
+                      "num_workers", "position_weight", "translation_weight", "masked_weight",
+                      "devices")
 
 
 @dataclasses.dataclass(frozen=True)
 class CkptConfig:
+    section_name: ClassVar[str] = "ckpt"
+
     every: int = 1000               # save every N steps (and always at the end)
     keep: int = 3                   # keep the last k
     keep_best: bool = True          # also keep the best by validation loss in best/
     resume: bool = True             # continue from the latest checkpoint in the work dir
 
     def __post_init__(self):
-        _check_positive(self, "every", "keep")
+        check_types(self)
+        _positive(self, "every", "keep")
 
 
 # ------------------------------------------------------------------------------------- the run
 @dataclasses.dataclass(frozen=True)
 class Config:
+    section_name: ClassVar[str] = "config"
+
     model: PoseBERTConfig = dataclasses.field(default_factory=PoseBERTConfig)  # smpl sizes
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
     mask: MaskConfig = dataclasses.field(default_factory=MaskConfig)
@@ -436,21 +501,7 @@ class Config:
     name: str = "custom"
 
     def __post_init__(self):
-        _check_finite(self, "")
-        m = self.model
-        if getattr(m, "pos_encoding", None) == "learned" and self.data.window > m.max_len:
-            raise ValueError(f"data.window={self.data.window} is longer than model.max_len="
-                             f"{m.max_len}, the rows of the learned positional encoding")
-
-
-def _check_finite(node, where: str) -> None:
-    """Every float of every section (tuples included) must be finite: an inf or NaN learning
-    rate, weight or probability would train on garbage without a word."""
-    if dataclasses.is_dataclass(node):
-        for f in dataclasses.fields(node):
-            _check_finite(getattr(node, f.name), f"{where}.{f.name}" if where else f.name)
-    elif isinstance(node, (tuple, list)):
-        for i, v in enumerate(node):
-            _check_finite(v, f"{where}[{i}]")
-    elif isinstance(node, float) and not math.isfinite(node):
-        raise ValueError(f"{where} must be a finite number, got {node!r}")
+        check_types(self)  # each section checked its own fields when it was built
+        if self.model.pos_encoding == "learned" and self.data.window > self.model.max_len:
+            raise ValueError(f"data.window must be <= model.max_len={self.model.max_len} (the "
+                             f"rows of the learned positional encoding), got {self.data.window}")

@@ -16,7 +16,6 @@ exponential map, which is the identity at the rest pose.
 """
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 

@@ -1,8 +1,7 @@
 """The training pipeline: (sequence, start) windows of a MotionStore -> augmented, perturbed,
 batched model inputs, as a grain dataset. NumPy only (grain workers are separate processes).
 
-    ds = make_train_dataset("~/.cache/posebert-jax/data/lafan", "train", window=16,
-                            batch_size=32, seed=0)
+    ds = make_train_dataset(cfg, "~/.cache/posebert-jax/data/lafan")  # a Config's window, batch...
     it = iter(ds)
     batch = next(it)              # dict of np.float32 arrays, keys below
     state = it.get_state()        # JSON-serialisable; it.set_state(state) resumes exactly
@@ -47,7 +46,7 @@ import logging
 import math
 import os
 from pathlib import Path
-from typing import Any, Callable, Literal, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -57,7 +56,7 @@ from posebert_jax.maths import np_rotations as npr
 from posebert_jax.data import representations as rep
 from posebert_jax.data.augment import MirrorSpec
 from posebert_jax.config.sections import AXES, AugmentConfig, DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE, DataConfig, REPRESENTATIONS
-from posebert_jax.config.sections import MaskConfig
+from posebert_jax.config.sections import Config, MaskConfig
 
 __all__ = [ "WindowSource", "WindowTransform", "BatchTransform", "InputEncoder",
            "make_train_dataset", "input_dim", "no_augmentation",
@@ -425,19 +424,22 @@ def _warn_if_all_padded(store, src: WindowSource, split) -> None:
                     int(lengths.max()), src.window, 100 * pad)
 
 
-def make_train_dataset(store, split: str | Sequence[str], *, window: int, batch_size: int,
-                       seed: int, data_cfg: DataConfig | None = None,
-                       mask_cfg: MaskConfig | None = None, aug_cfg: AugmentConfig | None = None,
-                       num_workers: int = 0,
+def make_train_dataset(cfg: Config, store, split: str | Sequence[str] | None = None, *,
+                       batch_size: int | None = None, seed: int | None = None,
+                       augment: bool = True, num_workers: int | None = None,
                        sequence_filter: Callable[[Any], bool] | None = None,
                        shard_index: int = 0, shard_count: int = 1):
     """The infinite training stream of batches (see the module docstring) as a grain IterDataset.
 
     ``iter(ds)`` gives an iterator with ``get_state()`` / ``set_state(state)``; the state is a
     small JSON-serialisable dict, so a resumed run sees exactly the batches it would have seen.
+    cfg: the window (``cfg.data.window``) and the ``data``, ``mask`` and ``augment`` sections;
+    the other arguments default to it: split ``cfg.data.train_split``, batch_size
+    ``cfg.train.batch_size``, seed ``cfg.train.seed``, num_workers ``cfg.train.num_workers``.
     store: a folder path or an opened MotionStore (or any object with the same attributes).
-    split: a split name or a list of names; ``data_cfg.clips`` / ``exclude_clips`` and
+    split: a split name or a list of names; ``cfg.data.clips`` / ``exclude_clips`` and
     ``sequence_filter`` (a predicate on SequenceInfo, applied once here) select sequences.
+    augment=False: every random augmentation off (`no_augmentation`; validation batches).
     num_workers > 0 computes batches in that many grain worker processes (spawned: call from
     under ``if __name__ == "__main__":`` in scripts); the batches are identical to num_workers=0.
     shard_index / shard_count: this process's share when several read one stream (multi-host
@@ -447,9 +449,12 @@ def make_train_dataset(store, split: str | Sequence[str], *, window: int, batch_
     """
     import grain
 
-    data_cfg = data_cfg or DataConfig()
-    mask_cfg = mask_cfg or MaskConfig()
-    aug_cfg = aug_cfg or AugmentConfig()
+    data_cfg, mask_cfg, window = cfg.data, cfg.mask, cfg.data.window
+    aug_cfg = cfg.augment if augment else no_augmentation(cfg.augment)
+    split = data_cfg.train_split if split is None else split
+    batch_size = cfg.train.batch_size if batch_size is None else batch_size
+    seed = cfg.train.seed if seed is None else seed
+    num_workers = cfg.train.num_workers if num_workers is None else num_workers
     store = _open_store(store)
     if batch_size < 1:
         raise ValueError(f"make_train_dataset: batch_size must be >= 1, got {batch_size}")

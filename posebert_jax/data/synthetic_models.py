@@ -39,6 +39,7 @@ import types
 
 import numpy as np
 
+from posebert_jax.common.files import atomic_write
 from posebert_jax.maths.skeleton import MANO_PARENTS, SMPL_PARENTS
 
 __all__ = ["write_synthetic_smpl", "write_synthetic_mano", "make_synthetic_smpl",
@@ -415,10 +416,10 @@ def _write(arrays: dict, path, dtype) -> str:
     d["kintree_table"] = arrays["kintree_table"].astype(np.int64).astype(np.uint32)  # -1 -> 2**32-1
     d["f"] = arrays["f"].astype(np.uint32)
     d["bs_style"], d["bs_type"] = "lbs", "lrotmin"
-    tmp = path + ".tmp"
-    with _fake_chumpy_module(), open(tmp, "wb") as fh:
-        pickle.dump(d, fh, protocol=2)
-    os.replace(tmp, path)
+    def write(tmp):
+        with _fake_chumpy_module(), open(tmp, "wb") as fh:
+            pickle.dump(d, fh, protocol=2)
+    atomic_write(path, write)
     return path
 
 

@@ -119,8 +119,9 @@ def predict_sequence(predict_fn, inputs: np.ndarray, mask: np.ndarray, window: i
     `predict_fn(inputs (B, T, D), mask (B, T)) -> {"sixd": (B, T, J*6), "rotmats": ..., ...}`.
     blend="average" (default): every frame is the mean of the 6D outputs of all windows that
     cover it, weighted by a triangle that peaks at the window centre, then Gram-Schmidt (other
-    per-frame outputs, e.g. translation, are averaged alike); stride defaults to T/8. On the
-    LAFAN1 test split this cut the fill error from 11.5 to 10.9 mm at equal denoising.
+    per-frame outputs, e.g. translation, are averaged alike); stride defaults to T/8. Each frame
+    then draws on several windows, the seams between windows blur out, and frames near a
+    window's edge (where the model sees one side only) weigh little.
     blend="centre": each frame takes the window in which it sits closest to the centre (stride
     defaults to T/2). A sequence shorter than the window is padded with masked frames.
     """
@@ -251,7 +252,7 @@ def sequence_model(trainer, params, cfg, skeleton, *, up_axis: str | None = None
     up = cfg.augment.up_axis or up_axis or "y"
     return SequenceModel(functools.partial(trainer.predict, params), d.window, encoder=enc,
                          camera=d.use_camera, root_offset=tuple(np.asarray(skeleton.offsets[0]).tolist()),
-                         up_axis=up, frame_step=int(getattr(d, "frame_step", 1)))
+                         up_axis=up, frame_step=int(d.frame_step))
 
 
 def _as_model(model, predict_fn, window) -> SequenceModel | None:
@@ -388,22 +389,8 @@ def load_sequence_model(workdir, *, best: bool = True, store=None):
     from posebert_jax.training.train import load_trained
     trainer, params, cfg = load_trained(workdir, best=best)
     store = MotionStore.open(store or cfg.data.store)
-    up = (getattr(store, "manifest", None) or {}).get("up_axis")
+    up = (store.manifest or {}).get("up_axis")
     return sequence_model(trainer, params, cfg, store.skeleton, up_axis=up), cfg, store
-
-
-def evaluate_workdir(workdir, *, store=None, splits=("test",), tasks=(DENOISE, FILL),
-                     best: bool = True) -> dict:
-    """Denoise / fill scores of a trained work dir on whole sequences of `splits` of its store
-    (or `store`), for any input representation. `tasks.run_tasks` adds the other tasks."""
-    model, _, store = load_sequence_model(workdir, best=best, store=store)
-    out = {}
-    for split in splits:
-        seqs, roots = split_clips(store, split)
-        for task in tasks:
-            out[f"{split}_{task.name}"] = evaluate_sequences(seqs, store.skeleton, task,
-                                                             model=model, roots=roots)
-    return out
 
 
 def format_table(results: dict, extra=()) -> str:

@@ -1,5 +1,5 @@
 """Reports of `tasks.run_tasks` results: report.json (every number), report.md (tables in the
-paper's shape, the issue's goals met or not) and plots (matplotlib, Agg backend):
+paper's shape, the evaluation goals met or not) and plots (matplotlib, Agg backend):
 
     drop_curve.png      MPJPE vs frame-drop rate, PoseBERT and the baselines
     per_frame.png       per-frame MPJPE along a test sequence (noise + dropped frames shaded)
@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
+from posebert_jax.common.files import atomic_write
 from posebert_jax.evaluation.evaluate import format_table
 
 REPORT_FILES = ("report.json", "report.md", "drop_curve.png", "per_frame.png", "future.png",
@@ -67,7 +67,9 @@ def _json_default(o):
 
 
 def goals(res: dict) -> dict:
-    """The issue's goals, each {"met": bool or None (not measurable), "detail": str}."""
+    """The evaluation goals (PoseBERT best on the drop curve and at every future horizon, its
+    in-betweening L2P against Interpolation), each {"met": bool or None (not measurable),
+    "detail": str}."""
     g = {}
     dc = res.get("drop_curve")
     if dc:
@@ -84,7 +86,8 @@ def goals(res: dict) -> dict:
         meas = [r for r in rows if r.get("posebert") is not None]
         lost = [r["horizon"] for r in meas if r["posebert"] > min(r["no_velocity"], r["velocity"])]
         nm = [r["horizon"] for r in rows if r.get("posebert") is None]
-        # the goal is the issue's (no / constant velocity); the damped baseline is reported beside
+        # the goal is set against the task's own baselines (no / constant velocity); the damped one
+        # is a stronger extra, reported beside
         damped = [r["horizon"] for r in meas if r.get("damped_velocity") is not None
                   and r["posebert"] > r["damped_velocity"]]
         detail = ("best at every measurable horizon" if not lost else
@@ -351,12 +354,6 @@ def plot_skeleton_strip(example, path, *, up_axis: str = "y") -> None:
 # writer
 
 
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_report(res: dict, out_dir, *, title: str = "PoseBERT evaluation", force: bool = False,
                  up_axis: str = "y") -> Path:
     """Writes report.json, report.md and the plots into out_dir; returns report.md's path.
@@ -371,7 +368,7 @@ def write_report(res: dict, out_dir, *, title: str = "PoseBERT evaluation", forc
     data["goals"] = goals(data)
     if example is not None:
         data["per_frame_example"] = example["per_frame"]
-    _write_text(out / "report.json", json.dumps(data, indent=2, default=_json_default) + "\n")
+    atomic_write(out / "report.json", json.dumps(data, indent=2, default=_json_default) + "\n")
     extra = compared_labels(data)
     if data.get("drop_curve"):
         plot_drop_curve(data["drop_curve"], out / "drop_curve.png", extra)
@@ -380,5 +377,5 @@ def write_report(res: dict, out_dir, *, title: str = "PoseBERT evaluation", forc
     if example is not None:
         plot_per_frame(example, out / "per_frame.png", extra)
         plot_skeleton_strip(example, out / "skeleton_strip.png", up_axis=up_axis)
-    _write_text(out / "report.md", markdown(data, title) + "\n")
+    atomic_write(out / "report.md", markdown(data, title) + "\n")
     return out / "report.md"

@@ -9,16 +9,9 @@
   5 / 10 / 15 / 30), vs no-velocity (hold the last pose) and constant angular velocity
   propagation, from clean and from noisy (0.05 rad) observations; the error is the MPJPE of the
   h-th future frame; horizons with k + h > the model's window are reported as not measurable;
-* ``inbetween``: the LAFAN1 transition benchmark (Harvey et al. 2020, facts from the public
-  ubisoft-laforge-animation-dataset code): test windows of 65 frames every 40, each centred on
-  its mean root position (horizontal plane) and turned about the up axis so that the root's
-  forward (its local +Y in the LAFAN1 rig) points to +X at the last of 10 context frames;
-  transitions of 5 / 15 / 30 frames, then one target frame; L2Q on global quaternions, L2P on
-  global positions normalised by the mean / std of the training set's windows (50 frames every
-  20, treated the same way), NPSS on global quaternions, all over the transition frames; the
-  Zero-Velocity (hold the last context frame) and Interpolation (slerp the local rotations, lerp
-  the root) baselines on the same windows. PoseBERT sees the context and the target frame, the
-  rest masked; it regresses rotations only, so its root path is the interpolation's lerp;
+* ``inbetween``: the LAFAN1 transition benchmark (`posebert_jax.evaluation.inbetween`): L2Q,
+  L2P and NPSS of 5 / 15 / 30-frame transitions between 10 context frames and a target frame,
+  against the Zero-Velocity and Interpolation baselines;
 * ``mpvpe``: with an SMPL(-like) body model file whose joints match the store's skeleton, the
   mean per-vertex error (mm, zero betas, root joint at the origin) of the denoise task.
 
@@ -32,21 +25,24 @@ import time
 
 import numpy as np
 
-from posebert_jax.evaluation import baselines
-from posebert_jax.evaluation import metrics
-from posebert_jax.maths import np_rotations as npr
-from posebert_jax.evaluation.evaluate import (DENOISE, FILL, SequenceModel, TaskSpec, evaluate_sequences,
-                                   positions_from_rotmats, split_clips)
+from posebert_jax.common.files import atomic_write
 from posebert_jax.data.masking import rotation_noise
+from posebert_jax.evaluation import baselines, metrics
+from posebert_jax.evaluation.evaluate import (DENOISE, FILL, SequenceModel, TaskSpec,
+                                              evaluate_sequences, positions_from_rotmats,
+                                              split_clips)
+from posebert_jax.evaluation.inbetween import INBETWEEN_LENGTHS, inbetween
 from posebert_jax.maths.skeleton import Skeleton
+
+__all__ = ["TASKS", "drop_curve", "future", "mpvpe", "run_tasks", "merge_compared",
+           "per_frame_example", "clip_windows", "quick_tasks", "add_evaluate_arguments",
+           "evaluate_command"]
 
 TASKS = ("denoise", "fill", "drop", "future", "inbetween", "mpvpe")
 DROP_RATES = tuple(round(0.1 * i, 1) for i in range(10))
 DROP_METHODS = ("nearest", "slerp", "savgol", "median", "posebert")
 FUTURE_HORIZONS = (5, 10, 15, 30)
-INBETWEEN_LENGTHS = (5, 15, 30)
 NOISE_STD = 0.05
-_AXES = {"x": 0, "y": 1, "z": 2}
 
 
 def _mpjpe_mm(pred_rot: np.ndarray, gt_pos: np.ndarray, skeleton: Skeleton) -> float:
@@ -101,7 +97,9 @@ def clip_windows(sequences, roots, length: int, stride: int):
     return np.stack(rots).astype(np.float32), np.stack(trs).astype(np.float32)
 
 
-DAMPING = 0.8   # damped-velocity baseline: best of 0.6 / 0.8 / 0.9 at h = 5 on clean LAFAN1 test windows
+# Per-frame decay of the damped-velocity baseline's continued step: below 1 so that a long
+# horizon does not run away with the last frame's velocity.
+DAMPING = 0.8
 
 
 def future(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=None,
@@ -111,8 +109,7 @@ def future(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=
     observed + h (the h-th predicted one) over every window of observed + max(h) frames.
 
     Baselines: no velocity (the last pose held), constant velocity, and damped velocity (the
-    last step continued with weights DAMPING^k: a stronger short-horizon baseline than either,
-    beyond the issue's two).
+    last step continued with weights DAMPING^k: a stronger short-horizon baseline than either).
     Returns {"rows": [{"horizon", "posebert", "no_velocity", "velocity", "damped_velocity"}], "windows",
     "observed", "noise_std", "not_measurable": [h, ...]} (posebert None where observed + h >
     the model's window)."""
@@ -148,146 +145,6 @@ def future(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=
         rows.append(row)
     return {"rows": rows, "windows": W, "observed": observed, "noise_std": noise_std,
             "not_measurable": [h for h in horizons if h not in fits] if model is not None else []}
-
-
-# ============================================================================================
-# LAFAN1 in-betweening
-
-
-def lafan_windows(sequences, roots, window: int, offset: int):
-    """The benchmark's sliding windows: starts 0, offset, ... while start + window < n
-    (the official extractor's bound) -> (W, window, J, 3, 3), (W, window, 3)."""
-    rots, trs = [], []
-    for rot, root in zip(sequences, roots):
-        i = 0
-        while i + window < len(rot):
-            rots.append(rot[i:i + window])
-            trs.append(root[i:i + window])
-            i += offset
-    if not rots:
-        return None, None
-    return np.stack(rots).astype(np.float64), np.stack(trs).astype(np.float64)
-
-
-def yaw_to_x(forward: np.ndarray, up_axis: str = "y") -> np.ndarray:
-    """(..., 3) directions -> (..., 3, 3) rotations about the up axis taking each direction's
-    horizontal part to +X (the identity for a vertical direction)."""
-    u = np.zeros(3)
-    u[_AXES[up_axis]] = 1.0
-    f = forward - np.sum(forward * u, -1, keepdims=True) * u
-    x = np.array([1.0, 0.0, 0.0])
-    if up_axis == "x":
-        raise ValueError("tasks.yaw_to_x: +X cannot be the facing direction when X is up")
-    # signed angle from f to x about u
-    ang = np.arctan2(np.sum(np.cross(f, x) * u, -1), np.sum(f * x, -1))
-    return npr.axis_angle_rotmat(ang, _AXES[up_axis])
-
-
-def canonicalise_windows(rot: np.ndarray, root: np.ndarray, skeleton: Skeleton, *,
-                         n_past: int = 10, up_axis: str = "y",
-                         forward_axis=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
-    """Windows (W, L, J, 3, 3), root translations (W, L, 3) -> centred on the window's mean
-    root position in the horizontal plane, and turned about the up axis so the root's
-    `forward_axis` (its local +Y for the LAFAN1 rig, as the benchmark uses) points to +X at frame
-    n_past - 1. Only the root joint's rotation and position change."""
-    off0 = np.asarray(skeleton.offsets[0], np.float64)
-    p = root + off0                                           # (W, L, 3) root joint
-    up = _AXES[up_axis]
-    horiz = [a for a in range(3) if a != up]
-    p = p.copy()
-    p[..., horiz] -= p[..., horiz].mean(axis=1, keepdims=True)
-    fwd = np.einsum("wab,b->wa", rot[:, n_past - 1, 0], np.asarray(forward_axis, np.float64))
-    Q = yaw_to_x(fwd, up_axis)                                # (W, 3, 3)
-    rot = rot.copy()
-    rot[:, :, 0] = np.einsum("wab,wtbc->wtac", Q, rot[:, :, 0])
-    p = np.einsum("wab,wtb->wta", Q, p)
-    return rot, p - off0
-
-
-def _global_quats(G: np.ndarray) -> np.ndarray:
-    """(W, L, J, 3, 3) global rotations -> (W, L, J, 4) quaternions, continuous in time (each
-    frame's sign chosen closest to the previous frame's, as the benchmark's data are)."""
-    q = npr.rotmat_to_quat(G)
-    dots = np.sum(q[:, 1:] * q[:, :-1], -1)                   # (W, L-1, J)
-    flips = np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=1)
-    q[:, 1:] *= flips[..., None]
-    return q
-
-
-def lafan_position_stats(sequences, roots, skeleton: Skeleton, *, window: int = 50,
-                         offset: int = 20, n_past: int = 10, up_axis: str = "y",
-                         forward_axis=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std (J, 3) of the global joint positions of the training windows (50 frames
-    every 20, canonicalised like the test windows): L2P's normalisation."""
-    rot, root = lafan_windows(sequences, roots, window, offset)
-    if rot is None:
-        raise ValueError(f"tasks.lafan_position_stats: no training sequence longer than {window} frames")
-    rot, root = canonicalise_windows(rot, root, skeleton, n_past=n_past, up_axis=up_axis,
-                                     forward_axis=forward_axis)
-    _, P = npr.forward_kinematics(rot, skeleton.offsets, skeleton.parents, root)
-    P = P.reshape(-1, *P.shape[-2:])
-    std = P.std(0)
-    return P.mean(0), np.where(std > 1e-8, std, 1.0)  # a constant coordinate: left unscaled
-
-
-def _transition_scores(rot, root, gt_q, gt_P, skeleton, trans, mean, std) -> dict:
-    G, P = npr.forward_kinematics(rot, skeleton.offsets, skeleton.parents, root)
-    q = metrics.align_quat_signs(npr.rotmat_to_quat(G), gt_q)
-    W, n = len(rot), trans.stop - trans.start
-    return {"l2q": float(metrics.l2q(q[:, trans], gt_q[:, trans])),
-            "l2p": float(metrics.l2p(P[:, trans], gt_P[:, trans], mean, std)),
-            "npss": metrics.npss(gt_q[:, trans].reshape(W, n, -1), q[:, trans].reshape(W, n, -1)),
-            "mpjpe": 1000.0 * float(metrics.mpjpe(P[:, trans], gt_P[:, trans]))}
-
-
-def inbetween(test_sequences, test_roots, train_sequences, train_roots, skeleton: Skeleton,
-              model: SequenceModel | None, *, lengths=INBETWEEN_LENGTHS, n_past: int = 10,
-              window: int = 65, offset: int = 40, up_axis: str = "y",
-              forward_axis=(0.0, 1.0, 0.0), stats=None) -> dict:
-    """The LAFAN1 transition benchmark (see the module docstring) on our splits.
-
-    Returns {"rows": [{"length", "posebert": {"l2q", "l2p", "npss", "mpjpe"} or None,
-    "interp": {...}, "zero_vel": {...}}], "windows", "not_measurable": [...], ...}; mpjpe in mm
-    on global positions (root trajectory included)."""
-    rot, root = lafan_windows(test_sequences, test_roots, window, offset)
-    if rot is None:
-        raise ValueError(f"tasks.inbetween: no test sequence longer than {window} frames")
-    rot, root = canonicalise_windows(rot, root, skeleton, n_past=n_past, up_axis=up_axis,
-                                     forward_axis=forward_axis)
-    mean, std = stats if stats is not None else lafan_position_stats(
-        train_sequences, train_roots, skeleton, n_past=n_past, up_axis=up_axis,
-        forward_axis=forward_axis)
-    rows, skipped = [], []
-    for n in lengths:
-        L = n_past + n + 1
-        if L > window:
-            raise ValueError(f"tasks.inbetween: a transition of {n} needs {L} frames > window {window}")
-        r, t = rot[:, :L], root[:, :L]
-        G, P = npr.forward_kinematics(r, skeleton.offsets, skeleton.parents, t)
-        gt_q = _global_quats(G)
-        trans = slice(n_past, n_past + n)
-        mask = np.zeros((len(r), L), np.float32)
-        mask[:, :n_past] = 1.0
-        mask[:, -1] = 1.0
-        interp_rot = baselines.fill_slerp(r, mask)
-        interp_root = baselines.fill_linear(t, mask, axis=1)
-        zv_rot, zv_root = r.copy(), t.copy()
-        zv_rot[:, trans] = r[:, n_past - 1:n_past]
-        zv_root[:, trans] = t[:, n_past - 1:n_past]
-        row = {"length": n,
-               "interp": _transition_scores(interp_rot, interp_root, gt_q, P, skeleton, trans, mean, std),
-               "zero_vel": _transition_scores(zv_rot, zv_root, gt_q, P, skeleton, trans, mean, std),
-               "posebert": None}
-        if model is not None and L <= model.window and not model.camera:
-            pb = model.run_windows(r.astype(np.float32), t.astype(np.float32), mask).astype(np.float64)
-            row["posebert"] = _transition_scores(pb, interp_root, gt_q, P, skeleton, trans, mean, std)
-        elif model is not None:
-            skipped.append(n)
-        rows.append(row)
-    return {"rows": rows, "windows": int(len(rot)), "not_measurable": skipped,
-            "protocol": f"{window}-frame windows every {offset}, {n_past} context frames, one "
-                        "target frame; L2P normalised by the train split's 50-frame windows "
-                        "every 20; PoseBERT's root path = linear interpolation"}
 
 
 # ============================================================================================
@@ -476,21 +333,6 @@ def _leaves(x) -> np.ndarray:
     return np.asarray([x[k] for k in sorted(x)] if isinstance(x, dict) else [x], float)
 
 
-def inbetween_goal(rows) -> dict:
-    """The issue's goal: PoseBERT's L2P at 15 and 30 frames <= 0.45 x Interpolation's."""
-    res = {}
-    for r in rows:
-        if r["length"] in (15, 30):
-            pb = r.get("posebert")
-            res[r["length"]] = None if pb is None else pb["l2p"] / r["interp"]["l2p"]
-    return res
-
-
-__all__ = ["TASKS", "drop_curve", "future", "inbetween", "mpvpe", "run_tasks", "merge_compared",
-           "canonicalise_windows", "lafan_windows", "lafan_position_stats", "yaw_to_x",
-           "per_frame_example", "inbetween_goal", "clip_windows"]
-
-
 # ============================================================================================
 # the `evaluate` sub-command
 
@@ -555,7 +397,7 @@ def evaluate_command(args) -> int:
     for label, path in compared:
         other, ocfg, _ = load_sequence_model(path, best=not args.last, store=store.path)
         if label is None:
-            arch = getattr(ocfg.model, "arch", "posebert")
+            arch = ocfg.model.arch
             label = arch if arch != "posebert" and arch not in used else _safe_label(Path(path).name)
         used.add(label)
         others.append((label, path, other))
@@ -584,7 +426,7 @@ def evaluate_command(args) -> int:
     if args.json:
         data = {k: v for k, v in res.items() if k != "_plot"}
         data["goals"] = reports.goals(data)
-        Path(args.json).write_text(json.dumps(data, indent=2, default=reports._json_default) + "\n")
+        atomic_write(args.json, json.dumps(data, indent=2, default=reports._json_default) + "\n")
         print(f"wrote {args.json}")
     if not args.no_report:
         md = reports.write_report(res, out_dir, title=f"PoseBERT evaluation: {cfg.name}",

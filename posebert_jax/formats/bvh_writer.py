@@ -19,6 +19,8 @@ import os
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from posebert_jax.common.files import atomic_write
+
 __all__ = ["bvh_channel_layout", "write_bvh_like"]
 
 
@@ -73,7 +75,8 @@ def _frame_time(path) -> str:
 
 def write_bvh_like(template_path, out_path, rotmats, root_translation=None, *,
                    precision: int = 6) -> None:
-    """Writes `out_path` (a path or a text file object): template's hierarchy + new frames.
+    """Writes `out_path` (a path, written atomically, or a text file object): template's
+    hierarchy + new frames.
 
     rotmats: (N, J, 3, 3) local rotations in the template's joint order (End Sites excluded).
     root_translation: (N, 3) absolute root position in the file's units, or None to keep the
@@ -122,5 +125,4 @@ def write_bvh_like(template_path, out_path, rotmats, root_translation=None, *,
     if hasattr(out_path, "write"):
         out_path.write(text)
     else:
-        with open(out_path, "w") as f:
-            f.write(text)
+        atomic_write(out_path, text)

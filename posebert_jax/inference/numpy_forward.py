@@ -146,7 +146,7 @@ def _fill_linear(values, visible, fallback):
 
 def _extrapolate_ends(values, visible, lam):
     """Frames past the last visible e move on by lam (1 - lam^s) / (1 - lam) (v[e] - v[e-1]),
-    those before the first visible f by the same of (v[f] - v[f+1]); see model.extrapolate_ends."""
+    those before the first visible f by the same of (v[f] - v[f+1]); see models.signal.extrapolate_ends."""
     B, T, _ = values.shape
     out = values.copy()
     for b in range(B):   # a handful of windows: plain indexing is clearer than vectorising

@@ -38,8 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-from posebert_jax.inference.export import (ExportError, atomic_write, check_export, make_export,
-                                 write_export)
+from posebert_jax.inference.weights import (ExportError, check_export, make_export, write_export,
+                                            write_output)
 
 __all__ = ["OFFICIAL_PE_ROWS", "official_incompatibilities", "to_official_state",
            "from_official_state", "write_official", "read_official", "import_official"]
@@ -85,7 +85,7 @@ def _regressor_names(i: int, r: int) -> dict[str, tuple[str, bool]]:
 
 
 def to_official_state(arrays: dict, cfg) -> dict[str, np.ndarray]:
-    """Our export arrays (see `posebert_jax.inference.export`) -> the official state dict's arrays."""
+    """Our export arrays (see `posebert_jax.inference.weights`) -> the official state dict's arrays."""
     bad = official_incompatibilities(cfg)
     if bad:
         raise ExportError("this model has no official-layout equivalent: " + ", ".join(bad))
@@ -228,7 +228,7 @@ def write_official(model, out, *, force: bool = False) -> Path:
 
     def write(tmp):
         torch.save({"model_state_dict": state, "posebert_jax": notes}, tmp)
-    return atomic_write(out, write, force=force)
+    return write_output(out, write, force=force)
 
 
 def read_official(path) -> dict[str, np.ndarray]:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from posebert_jax.inference.export import ExportError, atomic_write
+from posebert_jax.inference.weights import ExportError, write_output
 
 __all__ = ["export_onnx", "onnx_inference_fn", "onnx_session"]
 
@@ -99,7 +99,7 @@ def _fill_linear_float_index(values, visible, fallback):
 
 @contextlib.contextmanager
 def _onnx_friendly():
-    from posebert_jax.models import posebert as model_lib
+    from posebert_jax.models import heads as model_lib
     from jax._src.export import shape_poly
     # jax2onnx's gather lowering deep-copies instructions holding symbolic dims, hence their
     # SymbolicScope; a copied scope is rebuilt half-initialised (its constraints are hashed
@@ -162,9 +162,9 @@ def export_onnx(model, out, *, window: int | None = None, force: bool = False,
     import jax
     import jax.numpy as jnp
     cfg = model.cfg
-    if getattr(cfg, "arch", "posebert") != "posebert":
+    if cfg.arch != "posebert":
         raise ExportError(f"only PoseBERT models export to ONNX (model.arch={cfg.arch!r})")
-    rough = cfg.noise_conditioning or getattr(cfg, "visible_gate", False) or (
+    rough = cfg.noise_conditioning or cfg.visible_gate or (
         cfg.init_from == "input" and cfg.start_filter and cfg.start_filter_gate)
     if cfg.pos_encoding == "sine":
         if not window:
@@ -188,12 +188,7 @@ def export_onnx(model, out, *, window: int | None = None, force: bool = False,
         except Exception as e:
             raise ExportError(f"jax2onnx could not convert the model ({type(e).__name__}: "
                               f"{str(e)[:500]})") from e
-    data = proto.SerializeToString()
-
-    def write(tmp):
-        with open(tmp, "wb") as f:
-            f.write(data)
-    return atomic_write(out, write, force=force)
+    return write_output(out, proto.SerializeToString(), force=force)
 
 
 def onnx_session(path, *, threads: int | None = None):

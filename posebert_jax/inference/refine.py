@@ -33,7 +33,6 @@ The pipeline (`refine_rotmats`), each step measured in benchmarks/refine_robustn
 from __future__ import annotations
 
 import dataclasses
-import io
 import os
 import time
 from pathlib import Path
@@ -92,7 +91,7 @@ class RefineOptions:
 
 # ------------------------------------------------------------------------------ model loading
 def load_refine_model(spec: str | os.PathLike) -> RefineModel:
-    """A training work dir (best checkpoint) or an exported weights file (`export.load_model`)."""
+    """A training work dir (best checkpoint) or an exported weights file (`weights.load_model`)."""
     import functools
     path = Path(spec)
     if path.is_dir():
@@ -113,16 +112,16 @@ def load_refine_model(spec: str | os.PathLike) -> RefineModel:
 
 
 def _weights_model(path: Path) -> RefineModel:
-    """An exported .npz / .safetensors (`export.load_export`): its window, input and skeleton."""
+    """An exported .npz / .safetensors (`weights.load_export`): its window, input and skeleton."""
     import jax
     from flax import nnx
 
-    from posebert_jax.inference import export
     from posebert_jax.config.sections import DataConfig
+    from posebert_jax.inference import weights
     from posebert_jax.maths.skeleton import Skeleton
     try:
-        model, config = export.load_export(path)
-    except (export.ExportError, OSError) as e:
+        model, config = weights.load_export(path)
+    except (weights.ExportError, OSError) as e:
         raise RefineError(path, f"not a usable weights file ({e})") from None
     graphdef, params = nnx.split(model)
 
@@ -468,12 +467,11 @@ def _refine_bvh(model, path, options) -> dict:
 
 
 # ------------------------------------------------------------------------------ the command
-def _atomic_write(out: Path, write_fn, suffix: str) -> None:
-    """write_fn(file object) into memory (binary for .npz, text for .bvh), then one atomic write."""
-    buf = io.BytesIO() if suffix == ".npz" else io.StringIO()
-    write_fn(buf)
-    data = buf.getvalue()
-    atomic_write(out, data if isinstance(data, bytes) else data.encode())
+def _write_npz(out: Path, arrays: dict) -> None:
+    def write(tmp):
+        with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a name
+            np.savez(f, **arrays)
+    atomic_write(out, write)
 
 
 def refine_file(model_spec, input_path, out_path, *, force: bool = False,
@@ -502,14 +500,14 @@ def refine_file(model_spec, input_path, out_path, *, force: bool = False,
         from posebert_jax.formats.bvh_writer import write_bvh_like
         res, info = _refine_bvh(model, inp, options)
         refined, tr = res["bvh"]
-        _atomic_write(out, lambda f: write_bvh_like(inp, f, refined, tr), ".bvh")
+        write_bvh_like(inp, out, refined, tr)
     else:
         arrays = _open_npz(inp)
         if model.representation == "rotations":
             res, info = _refine_npz_rotations(model, inp, arrays, options)
         else:
             res, info = _refine_npz_keypoints(model, inp, arrays, options)
-        _atomic_write(out, lambda f: np.savez(f, **res), ".npz")
+        _write_npz(out, res)
     info["output"] = str(out)
     return info
 

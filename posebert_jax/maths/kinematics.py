@@ -22,12 +22,8 @@ __all__ = ["forward_kinematics", "positions_root_at_origin", "validate_parents",
            "tree_levels", "DEFAULT_FK_METHOD", "FK_METHODS"]
 
 FK_METHODS = ("unrolled", "levels")
-# Chosen by benchmarks/bench_fk.py. Measured on the 2-core CPU dev box (jax 0.10.2, shared,
-# median of 500 jitted calls, float32): forward pass, unrolled vs levels, in ms:
-#   SMPL 24 joints:    B=512 0.34 vs 0.35,  32x16 0.38 vs 0.44
-#   LAFAN 22 joints:   B=512 0.39 vs 0.45,  32x16 0.32 vs 0.41
-# Unrolled won the forward pass in every configuration and run; value_and_grad was mixed
-# (1.05-1.7 ms unrolled, 1.1-3.7 ms levels). Re-measure on GPU before changing the default.
+# Unrolled: the faster forward pass on CPU for the SMPL and LAFAN1 trees in every batch shape
+# benchmarks/bench_fk.py times (value_and_grad is a tie); re-run it on GPU before changing this.
 DEFAULT_FK_METHOD = "unrolled"
 
 

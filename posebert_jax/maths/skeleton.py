@@ -118,7 +118,3 @@ def smpl_skeleton(offsets, units: str = "m") -> Skeleton:
     """The SMPL 24-joint tree with the given rest offsets (24, 3) (see `offsets_from_joints`)."""
     return Skeleton(SMPL_JOINT_NAMES, SMPL_PARENTS, offsets, units)
 
-
-def mano_skeleton(offsets, units: str = "m") -> Skeleton:
-    """The MANO 16-joint tree with the given rest offsets (16, 3)."""
-    return Skeleton(MANO_JOINT_NAMES, MANO_PARENTS, offsets, units)

@@ -1,10 +1,11 @@
 """The paper's recurrent baseline: a bidirectional GRU with PoseBERT's input/output contract.
 
-Selected by ``model.arch = "bigru"`` (`model.build_model`), trained by the same `Trainer` and
-loop, scored by the same tasks, so any study can compare the two. Everything but the sequence
-mixer is PoseBERT's: the embedding, the mask token replacing masked frames, the starting pose
-(mean or the input, filled, optionally start-filtered and gated), the noise conditioning and the
-regressor after every layer. Each layer is
+Selected by ``model.arch = "bigru"`` (`models.build.build_model`), trained by the same
+`Trainer` and loop, scored by the same tasks, so any study can compare the two. Everything but
+the sequence mixer is PoseBERT's: the embedding, the mask token replacing masked frames, and the
+shared `models.heads.PoseHeads` (the starting pose: mean or the input, filled, optionally
+start-filtered and gated; the noise conditioning; the regressor after every layer; the visible
+gate). Each layer is
 
     x = x + Dropout(BiGRU(LN(x)))          hidden dim/2 per direction, concatenated -> dim
     x = x + FF(LN(x))                      PoseBERT's feed-forward (mlp_dim)
@@ -26,8 +27,9 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from posebert_jax.models.posebert import FeedForward, PoseBERT, _dropout, _Keys, _linear, _norm, gate_visible, init_pose_heads, pose_outputs, translation_start, window_roughness
 from posebert_jax.config.sections import PoseBERTConfig
+from posebert_jax.models.heads import PoseHeads, pose_outputs, translation_start
+from posebert_jax.models.layers import DropoutKeys, FeedForward, dropout, layer_norm, linear
 
 __all__ = ["BiGRU", "BiGRULayer"]
 
@@ -39,7 +41,7 @@ class BiGRULayer(nnx.Module):
 
     def __init__(self, d_in: int, hidden: int, *, dtype, rngs: nnx.Rngs):
         self.hidden = hidden
-        self.w_in = _linear(d_in, 2 * 3 * hidden, dtype=dtype, rngs=rngs)   # [fwd r z n | bwd]
+        self.w_in = linear(d_in, 2 * 3 * hidden, dtype=dtype, rngs=rngs)   # [fwd r z n | bwd]
         orth = jax.nn.initializers.orthogonal()
         self.w_h = nnx.Param(jnp.stack([orth(rngs.params(), (hidden, 3 * hidden), jnp.float32)
                                         for _ in range(2)]))                 # (2, H, 3H)
@@ -67,19 +69,21 @@ class BiGRULayer(nnx.Module):
 
 
 class _GRUBlock(nnx.Module):
+    """x + Dropout(BiGRU(LN(x))), then x + FF(LN(x)): (B, T, dim) -> (B, T, dim)."""
+
     def __init__(self, cfg: PoseBERTConfig, *, dtype, rngs):
-        self.rnn_norm = _norm(cfg.dim, dtype=dtype, rngs=rngs)
+        self.rnn_norm = layer_norm(cfg.dim, dtype=dtype, rngs=rngs)
         self.rnn = BiGRULayer(cfg.dim, cfg.dim // 2, dtype=dtype, rngs=rngs)
         self.drop = nnx.Dropout(cfg.dropout)
-        self.ff_norm = _norm(cfg.dim, dtype=dtype, rngs=rngs)
+        self.ff_norm = layer_norm(cfg.dim, dtype=dtype, rngs=rngs)
         self.ff = FeedForward(cfg.dim, cfg.mlp_dim, cfg.dropout, dtype=dtype, rngs=rngs)
 
-    def __call__(self, x, keys: _Keys):
-        x = x + _dropout(self.drop, self.rnn(self.rnn_norm(x)), keys())
+    def __call__(self, x, keys: DropoutKeys):
+        x = x + dropout(self.drop, self.rnn(self.rnn_norm(x)), keys())
         return x + self.ff(self.ff_norm(x), keys)
 
 
-class BiGRU(nnx.Module):
+class BiGRU(PoseHeads):
     """Bidirectional-GRU baseline with PoseBERT's contract:
 
     __call__(inputs (B, T, input_dim), mask (B, T) [1 = visible], *, dropout_key=None) ->
@@ -89,9 +93,6 @@ class BiGRU(nnx.Module):
     the transformer, a padding frame still passes the recurrence as a mask token, so outputs
     next to padding depend (slightly) on how much padding there is.
     """
-
-    # The starting pose (fill, start filter, gate) is exactly PoseBERT's.
-    _initial_pose = PoseBERT._initial_pose
 
     def __init__(self, cfg: PoseBERTConfig, *, rngs: nnx.Rngs):
         if not isinstance(cfg, PoseBERTConfig):
@@ -104,11 +105,11 @@ class BiGRU(nnx.Module):
                              "regressor_at_end is a transformer ablation")
         self.cfg = cfg
         dtype = jnp.dtype(cfg.dtype)
-        self.embed = _linear(cfg.input_dim, cfg.dim, dtype=dtype, rngs=rngs)
+        self.embed = linear(cfg.input_dim, cfg.dim, dtype=dtype, rngs=rngs)
         self.mask_token = nnx.Param(jax.random.normal(rngs.params(), (cfg.dim,), jnp.float32))
         self.blocks = nnx.List([_GRUBlock(cfg, dtype=dtype, rngs=rngs) for _ in range(cfg.depth)])
 
-        init_pose_heads(self, cfg, dtype=dtype, rngs=rngs)
+        self.init_heads(dtype=dtype, rngs=rngs)
 
     def __call__(self, inputs, mask, *, dropout_key=None):
         cfg = self.cfg
@@ -120,14 +121,11 @@ class BiGRU(nnx.Module):
         B, T, _ = inputs.shape
         visible = mask > 0.5 if mask.dtype != jnp.bool_ else mask
         inputs = jnp.where(visible[..., None], inputs, 0.0)   # no NaN of masked frames leaks
-        keys = _Keys(dropout_key)
+        keys = DropoutKeys(dropout_key)
         x = self.embed(inputs)
         x = jnp.where(visible[..., None], x, self.mask_token[...].astype(x.dtype))
-        rough = None
-        if cfg.noise_conditioning:
-            rough = window_roughness(inputs[..., :cfg.output_dim], visible)
-            x = x + self.noise_embed(((rough + 9.0) / 4.0)[:, None, None].astype(x.dtype))
-        y = self._initial_pose(inputs, visible, rough)
+        x, rough = self.condition_on_noise(x, inputs, visible)
+        y = self.initial_pose(inputs, visible, rough)
         with_t = cfg.predict_translation
         yt = translation_start(cfg, B, T) if with_t else None
         layers, layers_t = [], []
@@ -139,7 +137,5 @@ class BiGRU(nnx.Module):
             if with_t:
                 yt = self.transl_regressors[r](x, yt, cfg.regressor_iters, keys)
                 layers_t.append(yt)
-        if cfg.visible_gate:
-            y, layers = gate_visible(self.visible_gate[...], inputs[..., :cfg.output_dim],
-                                     visible, y, layers)
+        y, layers = self.apply_visible_gate(inputs, visible, y, layers)
         return pose_outputs(cfg, y, layers, yt, layers_t)

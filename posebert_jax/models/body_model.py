@@ -1,8 +1,9 @@
 """SMPL / MANO body models: the JAX BodyModel and linear blend skinning (LBS).
 
-Loading (`load_body_model`, through `body_model_io`, which has no JAX) reads the official SMPL / MANO `.pkl` files (latin1 pickles written by
-Python 2, whose arrays may be chumpy `Ch` objects or scipy sparse matrices) without chumpy
-installed, and `.npz` files holding the same keys:
+Loading (`load_body_model`, through `formats.body_model_io`, which has no JAX) reads the official
+SMPL / MANO `.pkl` files (latin1 pickles written by Python 2, whose arrays may be chumpy `Ch`
+objects or scipy sparse matrices) without chumpy installed, and `.npz` files holding the same
+keys:
 
     v_template (V, 3)          rest (template) vertices
     shapedirs  (V, 3, B)       shape blend shapes (B betas; 10 for SMPL/MANO, 300 for SMPL 1.1)
@@ -24,25 +25,22 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from posebert_jax.formats.body_model_io import MANO_KEYS, REQUIRED_KEYS, BodyModelFormatError, read_body_model
+from posebert_jax.formats.body_model_io import MANO_KEYS, BodyModelFormatError, read_body_model
 from posebert_jax.maths.kinematics import forward_kinematics
 from posebert_jax.maths.rotations import rotvec_to_rotmat
 from posebert_jax.maths.skeleton import (MANO_JOINT_NAMES, MANO_PARENTS, SMPL_JOINT_NAMES,
-                                   SMPL_PARENTS, Skeleton, offsets_from_joints)
+                                         SMPL_PARENTS, Skeleton, offsets_from_joints)
 
 __all__ = [
     "BodyModel", "BodyModelFormatError", "load_body_model", "shape_blend", "regress_joints",
     "rest_joints", "pose_blend", "lbs", "smpl_pose_to_rotmats", "mano_pose_to_rotmats",
     "mano_keypoints", "mano", "body_model_skeleton", "MANO_FINGERTIP_VERTEX_IDS",
-    "REQUIRED_KEYS", "MANO_KEYS",
 ]
 
 # Fingertip vertices of the MANO mesh (same ids for the right and the left hand: MANO_LEFT is a
 # mirror with the same topology), in the order of MANO_KEYPOINT_NAMES[16:]:
 # thumb, index, middle, ring, pinky.
 MANO_FINGERTIP_VERTEX_IDS: tuple[int, ...] = (744, 320, 443, 554, 671)
-
-
 
 
 @struct.dataclass
@@ -118,7 +116,8 @@ def shape_blend(model: BodyModel, betas) -> jax.Array:
     betas = jnp.asarray(betas, model.v_template.dtype)
     n = betas.shape[-1]
     if n > model.num_betas:
-        raise ValueError(f"shape_blend: {n} betas given but the model has {model.num_betas} shape components")
+        raise ValueError(f"shape_blend: {n} betas given but the model has {model.num_betas} "
+                         "shape components")
     return model.v_template + jnp.einsum("vcb,...b->...vc", model.shapedirs[..., :n], betas)
 
 
@@ -160,7 +159,8 @@ def lbs(model: BodyModel, betas, rotmats):
     """
     rotmats = jnp.asarray(rotmats, model.v_template.dtype)
     if rotmats.shape[-3:] != (model.num_joints, 3, 3):
-        raise ValueError(f"lbs: rotmats must be (..., {model.num_joints}, 3, 3), got {rotmats.shape}")
+        raise ValueError(f"lbs: rotmats must be (..., {model.num_joints}, 3, 3), "
+                         f"got {rotmats.shape}")
     v_shaped = shape_blend(model, betas)                      # (..., V, 3)
     j_rest = regress_joints(model, v_shaped)                  # (..., J, 3)
     v_posed = v_shaped + pose_blend(model, rotmats)           # (..., V, 3)
@@ -195,7 +195,8 @@ def mano_pose_to_rotmats(model: BodyModel, global_orient, hand_pose, *, use_pca:
         mean (relaxed) hand; True leaves it out, so zeros give the flat template hand.
     """
     if model.hands_components is None or model.hands_mean is None:
-        raise ValueError("mano_pose_to_rotmats: the model has no hands_components/hands_mean (not MANO)")
+        raise ValueError("mano_pose_to_rotmats: the model has no hands_components/hands_mean "
+                         "(not MANO)")
     dt = model.v_template.dtype
     hand_pose = jnp.asarray(hand_pose, dt)
     global_orient = jnp.asarray(global_orient, dt)
@@ -208,7 +209,8 @@ def mano_pose_to_rotmats(model: BodyModel, global_orient, hand_pose, *, use_pca:
         full = hand_pose @ model.hands_components[:k]
     else:
         if k != n_full:
-            raise ValueError(f"mano_pose_to_rotmats: use_pca=False needs (..., {n_full}) axis-angle, got {hand_pose.shape}")
+            raise ValueError(f"mano_pose_to_rotmats: use_pca=False needs (..., {n_full}) "
+                             f"axis-angle, got {hand_pose.shape}")
         full = hand_pose
     if not flat_hand_mean:
         full = full + model.hands_mean
@@ -245,4 +247,5 @@ def body_model_skeleton(model: BodyModel, betas=None, units: str = "m") -> Skele
     if betas.ndim != 1:
         raise ValueError(f"body_model_skeleton: betas must be (n,), got {betas.shape}")
     joints = np.asarray(rest_joints(model, betas), np.float64)
-    return Skeleton(model.joint_names, model.parents, offsets_from_joints(joints, model.parents), units)
+    return Skeleton(model.joint_names, model.parents,
+                    offsets_from_joints(joints, model.parents), units)

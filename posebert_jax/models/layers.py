@@ -1,25 +1,29 @@
-"""Fast building blocks of the model for XLA:CPU: a Linear layer and a dropout with the same
-parameters, the same numbers and the same random bits as `nnx.Linear` / `nnx.Dropout`.
+"""The models' building blocks: a Linear layer and a dropout with the same parameters, numbers
+and random bits as `nnx.Linear` / `nnx.Dropout` but faster on XLA:CPU, and the helpers every
+model here builds on (`linear`, `layer_norm`, `DropoutKeys`, `FeedForward`).
 
-Why (measured with a jax.profiler trace of the `smpl` train step, 1 core; see the SPEED note):
+Why the fast versions:
 
 * `Linear`: its backward is written out (`jax.custom_vjp`) as three 2-D GEMMs on (B*T, n)
   operands. Left to autodiff, the weight gradient x^T g reaches XLA as a dot contracting the
   row axis of both operands: XLA:CPU's YNNPACK dots reject a column-major operand, and for bf16
-  `OperandUpcaster` then turns it into an f32 Eigen dot (~120 GFLOP/s against ~700 with AMX
-  on a 512x512x512 product). Here x^T is materialised row-major first (a rank-3 transpose
-  that XLA cannot fold into the dot as a layout change), so the dot is a plain row-major
-  product that YNNPACK runs, in bf16 with f32 accumulation where the model computes in bf16.
-  (In f32 the row-contracting dot is left as is: XLA's Eigen dot is as fast and the copy is not.)
-  All three products accumulate in f32 (`preferred_element_type`); the weight and bias
-  gradients come out in f32 (the master weights' dtype).
+  `OperandUpcaster` then turns it into an f32 Eigen dot (several times slower than the AMX bf16
+  dot). Here x^T is materialised row-major first (a rank-3 transpose that XLA cannot fold into
+  the dot as a layout change), so the dot is a plain row-major product that YNNPACK runs, in
+  bf16 with f32 accumulation where the model computes in bf16. (In f32 the row-contracting dot
+  is left as is: XLA's Eigen dot is as fast and the copy is not free.) All three products
+  accumulate in f32 (`preferred_element_type`); the weight and bias gradients come out in f32
+  (the master weights' dtype).
 * `dropout`: the same Threefry-2x32 bits as `jax.random.bits` (hence the same masks as
-  nnx.Dropout, bit for bit), computed by an unrolled jnp Threefry that XLA fuses into one loop.
-  JAX lowers its threefry primitive on CPU as a rolled `while` loop (compile time), whose
-  16 per-site loops and their copies were ~15% of the step.
+  nnx.Dropout, bit for bit), computed by an unrolled jnp Threefry that XLA fuses into one loop;
+  JAX lowers its threefry primitive on CPU as a rolled `while` loop per dropout site.
+
+`nnx_reference()` switches both back to plain nnx.Linear / nnx.Dropout (the reference the fast
+versions are tested and timed against).
 """
 from __future__ import annotations
 
+import contextlib
 from functools import partial
 
 import jax
@@ -28,12 +32,17 @@ import numpy as np
 from flax import nnx
 from jax import lax
 
-__all__ = ["Linear", "dense", "dropout", "threefry2x32", "threefry_bits"]
+__all__ = ["Linear", "dense", "dropout", "threefry2x32", "threefry_bits", "linear", "layer_norm",
+           "DropoutKeys", "FeedForward", "nnx_reference", "LAYER_NORM_EPS"]
 
 _F32 = jnp.float32
+# PyTorch's nn.LayerNorm default, so imported official weights behave identically.
+LAYER_NORM_EPS = 1e-5
+# True inside `nnx_reference()`: `linear` builds nnx.Linear and `dropout` calls nnx.Dropout.
+_use_nnx = False
 # Compute dtypes whose weight gradient stays a dot contracting the rows of both operands (XLA:CPU
-# runs it as an Eigen dot): for f32 that measured 1.03x (smpl B32xT16) to 1.23x (lafan B128xT16)
-# faster than copying x^T first; for bf16 the copy wins (AMX YNNPACK dot vs an f32 upcast).
+# runs it as an Eigen dot, faster in f32 than copying x^T first); for bf16 the copy wins (AMX
+# YNNPACK dot against an f32 upcast).
 _WGRAD_TN = ("float32",)
 
 
@@ -150,7 +159,7 @@ def dropout(layer: nnx.Dropout, x, key):
     keep where uniform(bits) < 1 - rate (jax.random.bernoulli's float test on the same bits),
     kept values divided by 1 - rate."""
     if key is None or layer.rate == 0.0 or layer.rate == 1.0 or layer.broadcast_dims \
-            or not _fast_bits_ok(key):
+            or not _fast_bits_ok(key) or _use_nnx:
         return layer(x, deterministic=key is None, rngs=key)
     keep_prob = 1.0 - layer.rate
     bits = threefry_bits(key, x.shape)
@@ -159,3 +168,62 @@ def dropout(layer: nnx.Dropout, x, key):
         lax.shift_right_logical(bits, np.uint32(9)) | np.uint32(0x3F800000), _F32) - _F32(1.0)
     keep = floats < _F32(keep_prob)
     return lax.select(keep, x / jnp.asarray(keep_prob, x.dtype), jnp.zeros_like(x))
+
+
+# ----------------------------------------------------------------------- the models' helpers
+@contextlib.contextmanager
+def nnx_reference():
+    """Inside, `linear` builds plain nnx.Linear and `dropout` calls nnx.Dropout itself: the same
+    parameters and the same dropout masks, computed as Flax does. Models built and traced inside
+    are the reference the fast layers are tested and timed against (`--nnx-layers`)."""
+    global _use_nnx
+    saved, _use_nnx = _use_nnx, True
+    try:
+        yield
+    finally:
+        _use_nnx = saved
+
+
+def linear(n_in: int, n_out: int, *, dtype, rngs: nnx.Rngs, **kw) -> nnx.Linear:
+    """The models' Linear(n_in, n_out): float32 parameters (`kernel` (n_in, n_out), `bias`),
+    computed in `dtype` (`Linear`; nnx.Linear inside `nnx_reference()`). kw: nnx.Linear's
+    options (use_bias, kernel_init, ...)."""
+    cls = nnx.Linear if _use_nnx else Linear
+    return cls(n_in, n_out, dtype=dtype, param_dtype=jnp.float32, rngs=rngs, **kw)
+
+
+def layer_norm(n: int, *, dtype, rngs: nnx.Rngs) -> nnx.LayerNorm:
+    """LayerNorm over the last axis of size n, PyTorch's epsilon, float32 `scale` / `bias`."""
+    return nnx.LayerNorm(n, epsilon=LAYER_NORM_EPS, dtype=dtype, param_dtype=jnp.float32,
+                         rngs=rngs)
+
+
+class DropoutKeys:
+    """Deterministic per-site dropout keys from one key (None -> no dropout anywhere).
+
+    Each call returns the next site's key, fold_in(key, n) for the n-th call; site numbers are
+    fixed by trace order, so the same key gives the same masks every call. The models hold no
+    RNG state: their dropout masks come from the key passed to the forward pass.
+    """
+
+    def __init__(self, key):
+        self.key, self.n = key, 0
+
+    def __call__(self):
+        if self.key is None:
+            return None
+        self.n += 1
+        return jax.random.fold_in(self.key, self.n)
+
+
+class FeedForward(nnx.Module):
+    """(..., dim) -> (..., dim): Linear -> GELU (exact erf) -> Dropout -> Linear -> Dropout."""
+
+    def __init__(self, dim: int, hidden: int, dropout_rate: float, *, dtype, rngs: nnx.Rngs):
+        self.fc1 = linear(dim, hidden, dtype=dtype, rngs=rngs)
+        self.fc2 = linear(hidden, dim, dtype=dtype, rngs=rngs)
+        self.drop = nnx.Dropout(dropout_rate)
+
+    def __call__(self, x, keys: DropoutKeys):
+        h = dropout(self.drop, jax.nn.gelu(self.fc1(x), approximate=False), keys())
+        return dropout(self.drop, self.fc2(h), keys())

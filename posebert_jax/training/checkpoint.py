@@ -35,8 +35,10 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from posebert_jax.common.files import flatten, fsync_dir, read_json, write_json
+from posebert_jax.config.loading import to_dict
+from posebert_jax.config.sections import Config
 from posebert_jax.training import parallel
-from posebert_jax.common.files import fsync_dir, read_json, write_json
 
 log = logging.getLogger(__name__)
 
@@ -153,14 +155,6 @@ class RunCheckpointer:
         d = self._dir(best)
         return sorted(int(p.name) for p in d.iterdir() if p.is_dir() and p.name.isdigit()) \
             if d.is_dir() else []
-
-    def latest_step(self) -> int | None:
-        s = self.steps()
-        return s[-1] if s else None
-
-    def best_step(self) -> int | None:
-        s = self.steps(best=True) if self.keep_best else []
-        return s[-1] if s else None
 
     def folder(self, step: int, *, best: bool = False) -> Path:
         return self._dir(best) / str(step)
@@ -288,19 +282,9 @@ RESUMABLE_CHANGES = ("name", "train.steps", "train.time_limit_s", "train.log_eve
                      "ckpt.keep_best", "ckpt.resume")
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        out.update(_flatten(v, key + ".") if isinstance(v, dict) else {key: v})
-    return out
-
-
 def _config_defaults() -> dict:
     """Flattened defaults of every config field: the value a key had before it existed."""
-    from posebert_jax.config.loading import to_dict
-    from posebert_jax.config.sections import Config
-    return _flatten(to_dict(Config()))
+    return flatten(to_dict(Config()))
 
 
 def _check_compatible(folder: Path, saved: dict, current: dict) -> None:
@@ -312,7 +296,7 @@ def _check_compatible(folder: Path, saved: dict, current: dict) -> None:
 def config_differences(saved: dict, current: dict) -> list[str]:
     """What differs between a saved and a current config dict on the keys a resume may not
     change (`RESUMABLE_CHANGES` excepted), one "key: checkpoint X vs now Y" line each."""
-    a, b = _flatten(saved), _flatten(current)
+    a, b = flatten(saved), flatten(current)
     # A field added to the config after the checkpoint was written is absent from it; new
     # fields default to the old behaviour, so the checkpoint had the default.
     defaults = _config_defaults()

@@ -19,7 +19,7 @@ import socket
 import sys
 from pathlib import Path
 
-from posebert_jax.common.files import atomic_write, fsync_dir, read_json, write_json  # noqa: F401 (re-used here)
+from posebert_jax.common.files import atomic_write
 
 log = logging.getLogger(__name__)
 

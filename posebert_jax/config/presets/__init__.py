@@ -8,13 +8,16 @@
     model_preset("tiny", depth=1) # just its PoseBERTConfig, with overrides
 
 Adding a preset is adding one file here (it may build on another preset's get_config()).
-This package imports nothing at import time, so any module may read the names.
+The package itself imports only `config.errors` (a leaf), so any module may read the names;
+a preset's own module loads when it is asked for.
 """
 from __future__ import annotations
 
 import dataclasses
 import importlib
 import pkgutil
+
+from posebert_jax.config.errors import ConfigError
 
 
 def names() -> tuple[str, ...]:
@@ -25,7 +28,6 @@ def names() -> tuple[str, ...]:
 def get_config(name: str):
     """The `Config` of preset `name` (a `ConfigError` lists the known ones)."""
     if name not in names():
-        from posebert_jax.config.errors import ConfigError
         raise ConfigError(f"unknown preset {name!r}; known presets: {', '.join(names())}")
     return importlib.import_module(f"{__name__}.{name}").get_config()
 

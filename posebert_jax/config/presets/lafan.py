@@ -3,23 +3,25 @@
     posebert-jax prepare lafan            # once: fetches the clips, writes the store
     posebert-jax train --config lafan --workdir runs/lafan
 
-Minutes of data, not AMASS's 40 hours. What each change bought on the held-out test split
-is measured by experiments/lafan_levers.py (numbers in its docstring): regression from the
-input with linear fill of masked frames, a learnable start filter gated by the window's
-roughness, noise-level conditioning of the tokens, clean visible frames passed through
-(`model.visible_gate`), no random-pose replacement, half the windows noise-free with up to 40%
-masked (the demo's two tasks), a joint-position loss next to the rotation loss, a small fast
-model (more steps per minute), every augmentation on, and the best checkpoint by the validation
-split carved from test.bvh (set train.early_stop_patience to also stop early). 5000 steps take
-~5.5 min on 2 cores (the demo adds a time limit, `--minutes`, so a slower machine still finishes).
+Minutes of data, not AMASS's 40 hours, so every setting makes the most of few examples:
 
-What the visible gate bought (benchmarks/steps_to_win.py, 1 core, the demo's schedule; test
-split MPJPE mm, Savitzky-Golay 24.9 / 12.4, input 48.6 / 11.7, slerp fill 7.8): without it the
-model first beats Savitzky-Golay and the input on both tasks at step 3,500 (denoise 22.1, fill
-11.1: it added ~5 mm to the clean visible frames of the fill task); with it at step 1,250 (23.3 /
-9.1, visible frames within 0.1 mm of their input), and 21.1 / 8.5 at 2,750 steps (22.5 / 11.8
-without). Its cost: the fill task's missing frames, 28-30 mm against 26-28 without at the same
-steps (slerp 26.0), so slerp interpolation still fills best overall.
+- model: small and fast (D=128, 4 layers, 4 heads of 32): a few minutes give thousands of steps.
+- `init_from="input"`, `init_fill="linear"`: the regression starts from the input's own pose,
+  masked frames linearly interpolated between their visible neighbours; the model learns
+  corrections instead of whole poses.
+- `start_filter=9` with `start_filter_gate`: a learnable 9-tap temporal filter over that start,
+  blended in per window by its roughness, a cheap path to smoothing noisy windows that leaves
+  clean ones alone.
+- `noise_conditioning`: every token knows how rough the visible frames are (noisy or clean).
+- `visible_gate`: clean visible frames pass through unchanged, so the fill task need not learn
+  the identity on them.
+- mask: no random-pose replacement (the demo's inputs have no outlier frames to reject), half the
+  windows noise-free and up to 40% masked: the demo's two tasks, denoising and filling in.
+- augment: every augmentation on, to stretch minutes of motion.
+- train: a joint-position loss next to the rotation loss (`position_weight`: errors are judged
+  on joint positions), and the best checkpoint by the validation split carved from test.bvh (set
+  train.early_stop_patience to also stop early). 5000 steps take ~5.5 min on 2 cores (the demo
+  adds a time limit, `--minutes`, so a slower machine still finishes).
 """
 from posebert_jax.config.sections import AugmentConfig
 from posebert_jax.config.sections import CkptConfig, Config, OptimConfig, TrainConfig

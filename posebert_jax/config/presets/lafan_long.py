@@ -8,10 +8,10 @@ future prediction from 15 observed frames up to 30 frames ahead (45 frames).
 Masking reaches 70% of a window in blocks of up to 32 frames, so the model sees gaps as long as
 the benchmark's 30-frame transitions and windows whose end is missing (future prediction).
 Missing trailing frames start from the last step continued, damped (`model.extrapolate=0.8`):
-the one lever of `experiments/lafan_long_tasks.py` that beats constant velocity 5 frames ahead
-(68.0 against 73.0 mm from clean observations, best at every horizon clean and noisy). 9,000
-steps (~204 ms each on one core of a 2-core Xeon): 3,000 left clean future prediction behind
-constant velocity without the extrapolation and in-betweening 0.92x / 0.95x Interpolation.
+the start keeps moving the way the motion went for a few frames and then settles, instead of
+freezing on the last visible frame, so the model corrects a motion rather than invents one.
+9,000 steps (~204 ms each on one core of a 2-core Xeon): longer windows and harder masks need
+more steps than `lafan`'s 5,000.
 """
 import dataclasses
 

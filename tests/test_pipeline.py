@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation as Rot
 
 from posebert_jax.data import pipeline as D
-from posebert_jax.config.sections import DataConfig, REPRESENTATIONS
+from posebert_jax.config.sections import Config, DataConfig, REPRESENTATIONS
 from posebert_jax.maths import np_rotations as npr
 from posebert_jax.data import representations as rep
 from posebert_jax.config.sections import AugmentConfig
@@ -61,6 +61,11 @@ def store():
     return fake_store()
 
 
+def config(*, data=DataConfig(), mask=MaskConfig(), augment=AugmentConfig()) -> Config:
+    """A Config with these pipeline sections (the window: data.window, 16 by default)."""
+    return Config(data=data, mask=mask, augment=augment)
+
+
 def take(ds, n):
     it = iter(ds)
     return [next(it) for _ in range(n)]
@@ -73,7 +78,7 @@ def same(a, b):
 @pytest.mark.parametrize("representation", REPRESENTATIONS)
 def test_batch_keys_shapes_dtypes(store, representation):
     cfg = DataConfig(representation=representation)
-    b = take(D.make_train_dataset(store, "train", window=16, batch_size=4, seed=0, data_cfg=cfg), 1)[0]
+    b = take(D.make_train_dataset(config(data=cfg), store, "train", batch_size=4, seed=0), 1)[0]
     keys = set(D.BATCH_KEYS) | ({"target_transl"} if representation.endswith("+2d") else set())
     assert set(b) == keys
     din = D.input_dim(cfg, num_joints=J)
@@ -91,21 +96,21 @@ def test_batch_keys_shapes_dtypes(store, representation):
 
 
 def test_deterministic_for_a_seed(store):
-    a = take(D.make_train_dataset(store, "train", window=16, batch_size=4, seed=7), 3)
-    b = take(D.make_train_dataset(store, "train", window=16, batch_size=4, seed=7), 3)
-    c = take(D.make_train_dataset(store, "train", window=16, batch_size=4, seed=8), 3)
+    a = take(D.make_train_dataset(config(), store, "train", batch_size=4, seed=7), 3)
+    b = take(D.make_train_dataset(config(), store, "train", batch_size=4, seed=7), 3)
+    c = take(D.make_train_dataset(config(), store, "train", batch_size=4, seed=8), 3)
     assert all(same(x, y) for x, y in zip(a, b))
     assert not same(a[0], c[0])
 
 
 def test_checkpoint_restore_mid_epoch(store):
-    kw = dict(window=16, batch_size=4, seed=3)
-    it = iter(D.make_train_dataset(store, "train", **kw))
+    kw = dict(batch_size=4, seed=3)
+    it = iter(D.make_train_dataset(config(), store, "train", **kw))
     for _ in range(5):  # 5 x 4 of ~72 windows: mid-epoch
         next(it)
     state = json.loads(json.dumps(it.get_state()))  # JSON-serialisable
     expected = [next(it) for _ in range(4)]
-    it2 = iter(D.make_train_dataset(store, "train", **kw))
+    it2 = iter(D.make_train_dataset(config(), store, "train", **kw))
     it2.set_state(state)
     assert all(same(x, next(it2)) for x in expected)
 
@@ -113,8 +118,8 @@ def test_checkpoint_restore_mid_epoch(store):
 def test_epochs_reshuffled_and_infinite():
     st = fake_store(lengths=(64, 32), splits=("train", "train"))
     cfg = DataConfig(stride=16)  # windows: starts 0,16,32,48 and 0,16 -> 6 windows
-    ds = D.make_train_dataset(st, "train", window=16, batch_size=2, seed=1, data_cfg=cfg,
-                              mask_cfg=CLEAN_MASK, aug_cfg=NO_AUG)
+    ds = D.make_train_dataset(config(data=cfg, mask=CLEAN_MASK, augment=NO_AUG), st, "train",
+                              batch_size=2, seed=1)
     batches = take(ds, 3 * 4)  # 4 epochs of 3 batches: infinite stream
     keys = [tuple(np.round(r[0], 6)) for b in batches for r in b["target_root"]]
     epochs = [keys[i:i + 6] for i in range(0, 24, 6)]
@@ -134,9 +139,8 @@ def find_window(store, R):
 
 
 def test_clean_pipeline_reproduces_the_store(store):
-    b = take(D.make_train_dataset(store, "train", window=16, batch_size=8, seed=0,
-                                  data_cfg=DataConfig(pad_short=False), mask_cfg=CLEAN_MASK,
-                                  aug_cfg=NO_AUG), 1)[0]
+    cfg = config(data=DataConfig(pad_short=False), mask=CLEAN_MASK, augment=NO_AUG)
+    b = take(D.make_train_dataset(cfg, store, "train", batch_size=8, seed=0), 1)[0]
     for i in range(8):
         a = find_window(store, b["target_rotmats"][i])
         assert a is not None
@@ -147,9 +151,8 @@ def test_clean_pipeline_reproduces_the_store(store):
 
 def test_perturbations_leave_targets_untouched(store):
     mask_cfg = MaskConfig(joint_perturb=True, random_pose_fraction=0.3)
-    b = take(D.make_train_dataset(store, "train", window=16, batch_size=8, seed=0,
-                                  data_cfg=DataConfig(pad_short=False), mask_cfg=mask_cfg,
-                                  aug_cfg=NO_AUG), 1)[0]
+    cfg = config(data=DataConfig(pad_short=False), mask=mask_cfg, augment=NO_AUG)
+    b = take(D.make_train_dataset(cfg, store, "train", batch_size=8, seed=0), 1)[0]
     for i in range(8):  # targets are exact store windows ...
         assert find_window(store, b["target_rotmats"][i]) is not None
     clean = rep.rotations_to_input(b["target_rotmats"])
@@ -162,8 +165,8 @@ def test_perturbations_leave_targets_untouched(store):
 
 def test_augmentations_keep_valid_motion(store):
     aug = AugmentConfig(time_warp_prob=1.0)
-    b = take(D.make_train_dataset(store, "train", window=16, batch_size=16, seed=0,
-                                  mask_cfg=CLEAN_MASK, aug_cfg=aug), 2)
+    b = take(D.make_train_dataset(config(mask=CLEAN_MASK, augment=aug), store, "train",
+                                  batch_size=16, seed=0), 2)
     for x in b:
         R = x["target_rotmats"]
         np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
@@ -178,8 +181,7 @@ def test_augmentations_keep_valid_motion(store):
 
 def test_padding_short_sequences():
     st = fake_store(lengths=(10,), splits=("train",))
-    b = take(D.make_train_dataset(st, "train", window=16, batch_size=2, seed=0,
-                                  aug_cfg=NO_AUG), 1)[0]
+    b = take(D.make_train_dataset(config(augment=NO_AUG), st, "train", batch_size=2, seed=0), 1)[0]
     assert np.all(b["valid"][:, :10] == 1) and np.all(b["valid"][:, 10:] == 0)
     assert np.all(b["mask"][:, 10:] == 0) and not b["inputs"][:, 10:].any()
     # padding repeats the last real frame, so targets stay rotations; real frames are the clip
@@ -187,8 +189,8 @@ def test_padding_short_sequences():
                                np.broadcast_to(st.rotmats[9], (6, J, 3, 3)), atol=1e-6)
     np.testing.assert_allclose(b["target_rotmats"][0, :10], st.rotmats, atol=1e-6)
     with pytest.raises(ValueError, match="no sequence of at least"):
-        D.make_train_dataset(st, "train", window=16, batch_size=2, seed=0,
-                             data_cfg=DataConfig(pad_short=False))
+        D.make_train_dataset(config(data=DataConfig(pad_short=False)), st, "train", batch_size=2,
+                             seed=0)
 
 
 def test_windows_and_sequence_selection():
@@ -207,9 +209,8 @@ def test_windows_and_sequence_selection():
     with pytest.raises(ValueError, match="no sequences left"):
         D.WindowSource(st, "train", 16, clips=("nothing",))
     # the split list and clip filters reach make_train_dataset through DataConfig
-    b = take(D.make_train_dataset(st, ["test"], window=16, batch_size=2, seed=0,
-                                  data_cfg=DataConfig(exclude_clips=("clip0.bvh",)),
-                                  mask_cfg=CLEAN_MASK, aug_cfg=NO_AUG), 1)[0]
+    cfg = config(data=DataConfig(exclude_clips=("clip0.bvh",)), mask=CLEAN_MASK, augment=NO_AUG)
+    b = take(D.make_train_dataset(cfg, st, ["test"], batch_size=2, seed=0), 1)[0]
     assert all(find_window(st, r) >= 50 for r in b["target_rotmats"])  # only seq2 frames
 
 
@@ -227,21 +228,21 @@ def test_on_disk_store_and_pickling(tmp_path):
         a, b = src[i], src2[i]
         assert all(np.array_equal(a[k], b[k]) for k in a)
     # a store path works like an opened store
-    x = take(D.make_train_dataset(str(path), "train", window=16, batch_size=2, seed=0), 1)[0]
-    y = take(D.make_train_dataset(st, "train", window=16, batch_size=2, seed=0), 1)[0]
+    x = take(D.make_train_dataset(config(), str(path), "train", batch_size=2, seed=0), 1)[0]
+    y = take(D.make_train_dataset(config(), st, "train", batch_size=2, seed=0), 1)[0]
     assert same(x, y)
 
 
 def test_worker_processes_give_the_same_batches(store):
-    kw = dict(window=16, batch_size=4, seed=11)
-    ref = take(D.make_train_dataset(store, "train", **kw), 4)
-    it = iter(D.make_train_dataset(store, "train", num_workers=2, **kw))
+    kw = dict(batch_size=4, seed=11)
+    ref = take(D.make_train_dataset(config(), store, "train", **kw), 4)
+    it = iter(D.make_train_dataset(config(), store, "train", num_workers=2, **kw))
     got = [next(it) for _ in range(2)]
     state = json.loads(json.dumps(it.get_state()))
     got += [next(it) for _ in range(2)]
     it.close()
     assert all(same(a, b) for a, b in zip(ref, got))
-    it2 = iter(D.make_train_dataset(store, "train", num_workers=2, **kw))
+    it2 = iter(D.make_train_dataset(config(), store, "train", num_workers=2, **kw))
     it2.set_state(state)
     again = [next(it2) for _ in range(2)]
     it2.close()
@@ -282,9 +283,8 @@ def test_time_warped_windows_follow_the_store_motion(store, reverse):
     from scipy.spatial.transform import Slerp
     aug = AugmentConfig(yaw=False, mirror=False, time_warp_prob=1.0, reverse=reverse,
                         reverse_prob=1.0)
-    b = take(D.make_train_dataset(store, "train", window=16, batch_size=6, seed=2,
-                                  data_cfg=DataConfig(pad_short=False), mask_cfg=CLEAN_MASK,
-                                  aug_cfg=aug), 1)[0]
+    cfg = config(data=DataConfig(pad_short=False), mask=CLEAN_MASK, augment=aug)
+    b = take(D.make_train_dataset(cfg, store, "train", batch_size=6, seed=2), 1)[0]
     speeds = []
     for R, root in zip(b["target_rotmats"], b["target_root"]):
         tau = np.array([store_time(store, r) for r in root])
