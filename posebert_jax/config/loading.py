@@ -131,6 +131,8 @@ def from_dict(cls, d: dict, where: str = "config"):
         return _build(cls, d, prefix)
     except (TypeError, ValueError) as e:  # ConfigError included: one prefix, the source
         raise ConfigError(f"{where}: {e}") from e
+    except RecursionError:  # a value nested past the interpreter's limit (even its repr fails)
+        raise ConfigError(f"{where}: nested too deeply to be a configuration") from None
 
 
 # ------------------------------------------------------------------------------- overrides
@@ -201,6 +203,8 @@ def load_config(spec: str) -> Config:
             d = json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise ConfigError(f"{path}: not valid JSON ({e})") from e
+        except RecursionError:
+            raise ConfigError(f"{path}: JSON nested too deeply to be a configuration") from None
         return from_dict(Config, d, where=str(path))
     if path.suffix == ".py":
         try:
@@ -210,8 +214,13 @@ def load_config(spec: str) -> Config:
             if not hasattr(mod, "get_config"):
                 raise ConfigError(f"{path}: defines no get_config()")
             cfg = mod.get_config()
-        except ConfigError:
-            raise
+        except ConfigError as e:
+            if str(e).startswith(str(path)):
+                raise
+            raise ConfigError(f"{path}: {e}") from e
+        except RecursionError:  # the traceback (and the message) would be as deep
+            raise ConfigError(f"{path}: get_config() recursed or nested too deeply "
+                              f"(RecursionError)") from None
         except Exception as e:  # the user's code: report where it failed, not a traceback
             raise ConfigError(f"{path}{_where_in(path, e)}: {type(e).__name__}: {e}") from e
         if not isinstance(cfg, Config):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 
 from posebert_jax.config.errors import ConfigError
+from posebert_jax.config.memory import check_fits_memory
 from posebert_jax.config.presets import get_config as preset_config
 from posebert_jax.config.presets import names as preset_names
 from posebert_jax.config.sections import Config, PoseBERTConfig
@@ -28,9 +29,17 @@ def _unset_values(cfg: Config, field: str) -> set:
     return values
 
 
+def _training_splits(cfg: Config) -> tuple[str, ...]:
+    """The splits a run reads: its training split(s) and its validation split."""
+    train = cfg.data.train_split
+    return (*((train,) if isinstance(train, str) else tuple(train)), cfg.train.eval_split)
+
+
 def resolve_model_config(cfg: Config, store: MotionStore) -> PoseBERTConfig:
     """`cfg.model` with its data-dependent fields filled from `store`: input/output sizes and the
-    mean pose (a given mean pose of the right size is kept)."""
+    mean pose (a given mean pose of the right size is kept). Refuses (ConfigError) a model whose
+    training state cannot fit this machine's memory, and (StoreError) a store whose training or
+    validation frames are not finite, naming the sequence and frame."""
     J = store.skeleton.num_joints
     derived = {"num_joints": (J, "the joints of its skeleton"),
                "input_dim": (input_dim(cfg.data, num_joints=J),
@@ -46,6 +55,8 @@ def resolve_model_config(cfg: Config, store: MotionStore) -> PoseBERTConfig:
                           f"of the store {store.path} (or be None, the store's mean pose), got "
                           f"{len(mean)}")
     m = dataclasses.replace(cfg.model, input_dim=derived["input_dim"][0], num_joints=J)
+    check_fits_memory(m)  # before anything is allocated
+    store.check_finite(_training_splits(cfg))  # before any statistic of the frames
     if m.mean_pose is None:  # the start (init_from="mean") or the no-visible-frame fallback
         m = dataclasses.replace(m, mean_pose=mean_pose_from_store(store, cfg.data))
     return m

@@ -306,6 +306,30 @@ class MotionStore:
                              f"exclude_clips={list(exclude_clips)}")
         return out
 
+    def check_finite(self, splits: Sequence[str] | None = None, *, chunk: int = 1 << 16) -> None:
+        """Raises StoreError naming the store, the split, the sequence and its first frame holding
+        a NaN or inf in any array, over the sequences of `splits` (None = all). Reads each frame
+        once, `chunk` frames at a time; a split already checked on this store is not read again.
+        Training calls it before any statistic: a NaN there surfaces only as "SVD did not
+        converge" or a non-finite mean pose, far from the frame that caused it."""
+        wanted = self.splits if splits is None else tuple(s for s in splits if s in self.splits)
+        checked = self.__dict__.setdefault("_finite_splits", set())
+        for s in self.sequences:
+            if s.split not in wanted or s.split in checked:
+                continue
+            for key in ("rotations", "root_translation", "positions"):
+                a = getattr(self, key)
+                for lo in range(s.start, s.start + s.length, chunk):
+                    rows = np.asarray(a[lo:min(lo + chunk, s.start + s.length)])
+                    bad = ~np.isfinite(rows.reshape(len(rows), -1)).all(axis=1)
+                    if bad.any():
+                        frame = lo - s.start + int(np.argmax(bad))
+                        raise StoreError(f"{self.path}: split {s.split!r}, sequence {s.name!r}: "
+                                         f"{key}.npy is not finite (NaN or inf) at frame {frame} "
+                                         f"of the sequence (row {s.start + frame}); re-run the "
+                                         f"prepare step or drop that sequence")
+        checked.update(wanted)
+
     def sequence_slice(self, i: int) -> slice:
         return self.sequences[i].slice
 

@@ -9,7 +9,8 @@ from pathlib import Path
 
 from posebert_jax.common.files import atomic_write
 from posebert_jax.sweeps.results import (LOG_FILE, RESULT_FILE, metric_rows, read_result,
-                                         score_workdir, trained_to_the_end, write_result)
+                                         result_problem, score_workdir, trained_to_the_end,
+                                         write_result)
 from posebert_jax.sweeps.studies import Study, point_name
 
 COLUMNS = ("label", "name", "status", "steps", "best_step", "best_val_loss", "denoise_mpjpe",
@@ -20,6 +21,10 @@ COLUMNS = ("label", "name", "status", "steps", "best_step", "best_val_loss", "de
 def _result_row(study: Study, point: dict, workdir: Path) -> dict:
     row = {c: None for c in COLUMNS}
     row.update(label=study.label(point), name=workdir.name, status="missing")
+    problem = result_problem(workdir)
+    if problem:  # the sweep runs such a point again
+        row["status"] = f"damaged result ({problem})"
+        return row
     if not (workdir / RESULT_FILE).exists():
         if (workdir / LOG_FILE).exists():
             row["status"] = "failed or running"

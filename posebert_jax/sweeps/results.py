@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 from pathlib import Path
 
 from posebert_jax.common.files import atomic_write
@@ -20,6 +21,35 @@ def write_result(workdir: Path, result: dict) -> None:
 
 def read_result(workdir: Path) -> dict:
     return json.loads((workdir / RESULT_FILE).read_text())
+
+
+def result_problem(workdir: Path) -> str:
+    """'' when workdir/sweep_result.json is missing or a readable result; else one line naming
+    the file and what is wrong with it (a damaged file means the point is not finished)."""
+    path = Path(workdir) / RESULT_FILE
+    if not path.exists():
+        return ""
+    try:
+        r = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
+        return f"{path}: unreadable sweep result ({type(e).__name__}: {e})"
+    if not isinstance(r, dict):
+        return f"{path}: a sweep result is a JSON object, got {type(r).__name__}"
+    return ""
+
+
+def is_finished(workdir: Path) -> bool:
+    """Whether the point in `workdir` has a readable sweep result."""
+    return (Path(workdir) / RESULT_FILE).exists() and not result_problem(workdir)
+
+
+def set_aside_damaged(workdir: Path) -> Path:
+    """Moves a damaged sweep_result.json to sweep_result.json.damaged (kept, for a look) so the
+    point runs again; returns the new path."""
+    path = Path(workdir) / RESULT_FILE
+    aside = path.with_name(RESULT_FILE + ".damaged")
+    os.replace(path, aside)
+    return aside
 
 
 def metric_rows(workdir: Path, skip: int = 0) -> list[dict]:

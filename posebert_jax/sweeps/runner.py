@@ -4,21 +4,24 @@
 Every point runs in its own work dir, `OUT/<point_name(overrides)>`, where the worker trains it
 (resuming an interrupted run exactly from its latest checkpoint) and writes its test-split scores
 to `sweep_result.json`. A dir holding that file is finished and skipped, or reported "stale" and
-left alone when the study now resolves to another config (e.g. after a preset changed).
+left alone when the study now resolves to another config (e.g. after a preset changed); a damaged
+one is set aside (`sweep_result.json.damaged`) and the point runs again. A work dir that a live
+process holds (a point left running by a killed sweep, or another sweep of the same study) is
+waited for, then skipped when that process finished it.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shlex
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from posebert_jax.sweeps.results import LOG_FILE, RESULT_FILE
+from posebert_jax.sweeps.processes import (BUSY_EXIT, end_children, start_child, wait_child,
+                                           wait_until_free)
+from posebert_jax.sweeps.results import LOG_FILE, is_finished, result_problem, set_aside_damaged
 from posebert_jax.sweeps.studies import Study, point_name, point_overrides
 
 WORKER_MODULE = "posebert_jax.sweeps.worker"
@@ -47,7 +50,7 @@ class PointStatus:
     workdir: Path
     status: str             # "done" | "skipped" | "stale" | "failed"
     seconds: float = 0.0
-    error: str = ""
+    error: str = ""         # why it failed or is stale; for a skipped point, a note
 
 
 def _tail(path: Path, n: int = 6) -> str:
@@ -86,6 +89,10 @@ def _finished_status(study: Study, point: dict, workdir: Path, extra: list[str])
                              f"retrain it" if why else "")
 
 
+def _say(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
 def _sort_out(study: Study, out: Path, only: list[str] | None,
               extra: list[str]) -> tuple[dict[str, PointStatus], list[dict]]:
     """(statuses of the finished points, the unfinished points to run), both limited to `only`
@@ -95,7 +102,11 @@ def _sort_out(study: Study, out: Path, only: list[str] | None,
         name = point_name(p)
         if only and name not in only and study.label(p) not in only:
             continue
-        if (out / name / RESULT_FILE).exists():
+        problem = result_problem(out / name)
+        if problem:
+            aside = set_aside_damaged(out / name)
+            _say(f"{problem}; moved to {aside}, running the point again")
+        if is_finished(out / name):
             statuses[name] = _finished_status(study, p, out / name, extra)
         else:
             todo.append(p)
@@ -117,9 +128,12 @@ def _call_logged(cmd: list[str], log_path: Path, header: str, env: dict | None) 
     with log_path.open("a") as log:
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {header}\n")
         log.flush()
-        rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT,
-                             env={**os.environ, **(env or {})})
+        rc = wait_child(start_child(cmd, log, env))
     return rc, time.perf_counter() - t0
+
+
+# tries of a point whose work dir another process took between our look and the child's start
+_BUSY_TRIES = 3
 
 
 def _launch_point(study: Study, point: dict, workdir: Path, extra: list[str],
@@ -128,8 +142,16 @@ def _launch_point(study: Study, point: dict, workdir: Path, extra: list[str],
     workdir.mkdir(parents=True, exist_ok=True)
     log_path = workdir / LOG_FILE
     cmd = point_command(study.base, workdir, point, point_overrides(study, point, extra))
-    rc, dt = _call_logged(cmd, log_path, shlex.join(cmd), env)
-    if rc == 0 and (workdir / RESULT_FILE).exists():
+    rc, dt = BUSY_EXIT, 0.0
+    for _ in range(_BUSY_TRIES):
+        holder = wait_until_free(workdir, _say)
+        if holder and is_finished(workdir):
+            return PointStatus(name, point, workdir, "skipped", dt,
+                               f"finished by {holder} while this sweep waited")
+        rc, dt = _call_logged(cmd, log_path, shlex.join(cmd), env)
+        if rc != BUSY_EXIT:
+            break
+    if rc == 0 and is_finished(workdir):
         return PointStatus(name, point, workdir, "done", dt)
     return PointStatus(name, point, workdir, "failed", dt,
                        f"exit {rc}; {log_path}: {_tail(log_path, 3)}")
@@ -150,14 +172,22 @@ def run_study(study: Study, out: str | Path, *, jobs: int = 1, extra: list[str] 
     out.mkdir(parents=True, exist_ok=True)
     statuses, todo = _sort_out(study, out, only, list(extra))
     bar = tqdm(total=len(todo), disable=not progress, desc=f"sweep {study.name}", unit="point")
-    with ThreadPoolExecutor(max_workers=max(1, int(jobs))) as pool:
-        futures = [pool.submit(_launch_point, study, p, out / point_name(p), list(extra), env)
+    pool, futures = ThreadPoolExecutor(max_workers=max(1, int(jobs))), []
+    try:
+        futures += [pool.submit(_launch_point, study, p, out / point_name(p), list(extra), env)
                    for p in todo]
         for f in futures:
             s = f.result()
             statuses[s.name] = s
             _report(bar, s)
-    bar.close()
+    except BaseException:  # Ctrl-C, an error here: the children (own groups) must stop too
+        for f in futures:
+            f.cancel()
+        end_children()
+        raise
+    finally:
+        pool.shutdown(wait=True)
+        bar.close()
     return _in_study_order(study, statuses)
 
 
@@ -177,6 +207,14 @@ def _launch_group(study: Study, group: list[dict], out: Path, extra: list[str],
                   env: dict | None = None) -> list[PointStatus]:
     if len(group) == 1:
         return [_launch_point(study, group[0], out / point_name(group[0]), extra, env)]
+    for p in group:
+        wait_until_free(out / point_name(p), _say)
+    left = [p for p in group if not is_finished(out / point_name(p))]
+    if len(left) < len(group):  # finished by another process meanwhile
+        return [PointStatus(point_name(p), p, out / point_name(p), "skipped", 0.0,
+                            "finished by another process while this sweep waited")
+                for p in group if p not in left] + (
+                    _launch_group(study, left, out, extra, env) if left else [])
     wds = [out / point_name(p) for p in group]
     for wd in wds:
         wd.mkdir(parents=True, exist_ok=True)
@@ -187,7 +225,7 @@ def _launch_group(study: Study, group: list[dict], out: Path, extra: list[str],
                           f"vmapped group of {len(group)}: {[wd.name for wd in wds]}", env)
     for wd in wds[1:]:
         (wd / LOG_FILE).write_text(f"trained in a vmapped group; log: {log_path}\n")
-    return [PointStatus(wd.name, p, wd, "done", dt) if rc == 0 and (wd / RESULT_FILE).exists()
+    return [PointStatus(wd.name, p, wd, "done", dt) if rc == 0 and is_finished(wd)
             else PointStatus(wd.name, p, wd, "failed", dt, f"exit {rc}; {log_path}: {_tail(log_path, 3)}")
             for p, wd in zip(group, wds)]
 
@@ -203,9 +241,14 @@ def run_study_vmapped(study: Study, out: str | Path, *, k: int, extra: list[str]
     statuses, todo = _sort_out(study, out, only, list(extra))
     groups = vmap_groups(study, todo, k, list(extra))
     bar = tqdm(total=len(todo), disable=not progress, desc=f"sweep {study.name} (vmap {k})", unit="point")
-    for g in groups:
-        for s in _launch_group(study, g, out, list(extra), env):
-            statuses[s.name] = s
-            _report(bar, s)
-    bar.close()
+    try:
+        for g in groups:
+            for s in _launch_group(study, g, out, list(extra), env):
+                statuses[s.name] = s
+                _report(bar, s)
+    except BaseException:
+        end_children()
+        raise
+    finally:
+        bar.close()
     return _in_study_order(study, statuses)

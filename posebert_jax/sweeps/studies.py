@@ -18,6 +18,7 @@ import importlib.util
 import itertools
 import re
 import shlex
+import traceback
 from pathlib import Path
 from typing import Any, Callable
 
@@ -122,6 +123,16 @@ class Study:
         return varying[0] if len(varying) == 1 else None
 
 
+def _line_in(path: Path, e: BaseException) -> str:
+    """':LINE' of the deepest frame of `e` in the study file `path` ('' when none)."""
+    if (isinstance(e, SyntaxError) and e.lineno and e.filename
+            and Path(e.filename).resolve() == path.resolve()):
+        return f":{e.lineno}"
+    lines = [fr.lineno for fr in traceback.extract_tb(e.__traceback__)
+             if Path(fr.filename).resolve() == path.resolve()]
+    return f":{lines[-1]}" if lines else ""
+
+
 def load_study(path: str | Path) -> Study:
     """Imports a study file (see the module docstring); a malformed one is a StudyError."""
     path = Path(path)
@@ -132,9 +143,14 @@ def load_study(path: str | Path) -> Study:
     try:
         spec.loader.exec_module(mod)
     except Exception as e:  # a broken study file: say which one
-        raise StudyError(f"{path}: cannot import the study ({type(e).__name__}: {e})") from e
+        raise StudyError(f"{path}{_line_in(path, e)}: cannot import the study "
+                         f"({type(e).__name__}: {e})") from e
     if hasattr(mod, "get_sweep"):
-        points = mod.get_sweep()
+        try:
+            points = mod.get_sweep()
+        except Exception as e:  # the study's own code: where it failed, not a traceback
+            raise StudyError(f"{path}{_line_in(path, e)}: get_sweep() failed "
+                             f"({type(e).__name__}: {e})") from e
     elif hasattr(mod, "AXES"):
         axes = dict(mod.AXES)
         points = [dict(zip(axes, vals)) for vals in itertools.product(*axes.values())]

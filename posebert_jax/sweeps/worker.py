@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from posebert_jax.sweeps.processes import BUSY_EXIT, die_with_parent
 from posebert_jax.sweeps.results import score_workdir, write_result
 
 
@@ -97,14 +98,22 @@ def main(argv: list[str] | None = None) -> int:
     group.add_argument("--config", required=True)
     group.add_argument("--spec", required=True)
     a = p.parse_args(argv)
+    die_with_parent()
     import logging
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)
-    if a.what == "point":
-        print(_summary(run_point(a.config, a.overrides, a.workdir, name=a.name,
-                                 point=json.loads(a.point))))
-    else:
-        run_group(a.config, json.loads(a.spec), on_result=lambda r: print(_summary(r)))
+    from posebert_jax.training.workdir import LinkedRunFile, WorkdirBusy
+    try:
+        if a.what == "point":
+            print(_summary(run_point(a.config, a.overrides, a.workdir, name=a.name,
+                                     point=json.loads(a.point))))
+        else:
+            run_group(a.config, json.loads(a.spec), on_result=lambda r: print(_summary(r)))
+    except LinkedRunFile:
+        raise
+    except WorkdirBusy as e:  # another live process trains this point: the sweep waits for it
+        print(f"busy: {e}", flush=True)
+        return BUSY_EXIT
     return 0
 
 
