@@ -111,7 +111,7 @@ def test_yaw_rotates_about_the_vertical_through_the_first_root():
 
 
 def test_time_warp_speeds():
-    """warp_indices + slerp (what WindowTransform / BatchTransform do) against SciPy's Slerp."""
+    """warp_indices + slerp (the rule `batch_sampling.warp_and_reverse` follows) vs SciPy's Slerp."""
     J, N = 4, 40
     R = Rot.from_rotvec(np.cumsum(np.random.default_rng(0).normal(size=(N, J, 3)) * 0.1, 0)
                         .reshape(-1, 3)).as_matrix().reshape(N, J, 3, 3).astype(np.float32)

@@ -201,7 +201,7 @@ def mirror(rotmats: np.ndarray, root: np.ndarray, spec: MirrorSpec) -> tuple[np.
     out[..., 0, :, :] = rotmats[..., spec.perm[0], :, :] * (spec.world_sign[:, None]
                                                               * spec.rest_sign[None, :])
     p = (np.asarray(root) + spec.root_offset) * spec.world_sign
-    return out.astype(np.float32), (p - spec.root_offset).astype(np.float32)
+    return out.astype(np.float32, copy=False), (p - spec.root_offset).astype(np.float32)
 
 
 # ============================================================================================

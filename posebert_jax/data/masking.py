@@ -178,8 +178,9 @@ def sample_window_perturbation(rng: np.random.Generator, T: int, J: int, num_val
 
     Returns (eps (T, J, 3) float32 axis-angle: Gaussian noise plus the sparse random-joint
     perturbation, whichever are on; mask (T,) float32 drawn over the first ``num_valid`` real
-    frames, 0 on the padding; with ``tail_prob`` its last frames masked too). The pipeline applies ``R @ exp(eps)`` vectorised over the batch
-    (`apply_rotation_noise`).
+    frames, 0 on the padding; with ``tail_prob`` its last frames masked too). The one-window
+    definition of these draws: the pipeline draws a whole batch at once with
+    `batch_sampling.sample_eps` / `sample_masks`, which follow the same distributions.
     """
     eps = np.zeros((T, J, 3), np.float32)
     if cfg.noise and cfg.noise_std > 0 and (cfg.noise_prob >= 1.0 or rng.random() < cfg.noise_prob):

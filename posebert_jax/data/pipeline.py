@@ -8,24 +8,25 @@ batched model inputs, as a grain dataset. NumPy only (grain workers are separate
 
 Pipeline (grain, all transforms picklable top-level classes)::
 
-    MapDataset.source(WindowSource)   one element per (sequence, start) window, start stride
-      .seed(seed).shuffle().repeat()  reshuffled every epoch (seed folded with the epoch), infinite
-      .random_map(WindowTransform)    per window: draw its augmentations (time-warp speed,
-                                      reversal, mirror, yaw, [camera placement]) and
-                                      perturbations (rotation noise, joint perturbation, frame
-                                      mask) and gather its source frames
-      .batch(batch_size, drop_remainder=True)
-      .random_map(BatchTransform)     per batch, vectorised: apply them (slerp, mirror, yaw,
-                                      [camera] -> clean targets; R @ exp(eps) -> noisy), replace
-                                      frames by another sequence's poses, encode the
-                                      representation (6D / keypoints via FK / 2D), keypoint
-                                      noise, zero the masked frames
-      .to_iter_dataset(ReadOptions)   background threads prefetch batches
-      [.mp_prefetch(num_workers)]     worker processes, each computing whole batches
+    MapDataset.range(len(WindowSource))  one index per (sequence, start) window, start stride
+      .seed(seed).shuffle().repeat()     reshuffled every epoch (seed folded with the epoch), infinite
+      .batch(batch_size, drop_remainder=True)   a batch of window indices
+      .random_map(TrainBatch)            per batch, vectorised over its windows (no loop over
+                                         windows or frames), with grain's per-batch generator:
+        WindowDraws      draw every window's augmentations (time-warp speed, reversal, mirror,
+                         yaw, [camera placement]) and perturbations (rotation noise, joint
+                         perturbation, frame mask) (`batch_sampling`), gather all source frames
+                         with one fancy index into the store's memory-mapped arrays
+        BatchTransform   apply them (slerp, mirror, yaw, [camera] -> clean targets;
+                         R @ exp(eps) -> noisy), replace frames by another sequence's poses,
+                         encode the representation (6D / keypoints via FK / 2D), keypoint
+                         noise, zero the masked frames
+      .to_iter_dataset(ReadOptions)      background threads prefetch batches
+      [.mp_prefetch(num_workers)]        worker processes, each computing whole batches
 
-Every random draw comes from grain's per-element generators (seeded from `seed` and the element's
-index), so a pipeline is deterministic for a seed, identical for any number of workers, and the
-iterator state is just a position in the stream.
+Every random draw of a batch comes from grain's generator for that batch (seeded from `seed`
+and the batch's index in the stream), so a pipeline is deterministic for a seed, identical for
+any number of workers and threads, and the iterator state is just a position in the stream.
 
 Batch keys (all np.float32), exactly:
   inputs (B, T, Din)          perturbed model inputs, zeros on masked / padded frames
@@ -51,6 +52,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from posebert_jax.data import augment as aug_lib
+from posebert_jax.data import batch_maths as bm
+from posebert_jax.data import batch_sampling as bs
 from posebert_jax.data import masking as mask_lib
 from posebert_jax.maths import np_rotations as npr
 from posebert_jax.data import representations as rep
@@ -58,7 +61,7 @@ from posebert_jax.data.augment import MirrorSpec
 from posebert_jax.config.sections import AXES, AugmentConfig, DEFAULT_FOCAL, DEFAULT_IMAGE_SIZE, DataConfig, REPRESENTATIONS
 from posebert_jax.config.sections import Config, MaskConfig
 
-__all__ = [ "WindowSource", "WindowTransform", "BatchTransform", "InputEncoder",
+__all__ = [ "WindowSource", "WindowDraws", "TrainBatch", "BatchTransform", "InputEncoder",
            "make_train_dataset", "input_dim", "no_augmentation",
            "window_starts", "mean_pose_from_store", "BATCH_KEYS", "REPRESENTATIONS"]
 
@@ -191,27 +194,27 @@ class WindowSource:
 
 
 # ============================================================================================
-# per-window transform: augment, then perturb
+# batch draws: every window's augmentations and perturbations, and its frames
 
-class WindowTransform:
-    """grain random map (callable(element, rng)): draws everything random about one window.
+class WindowDraws:
+    """Window indices (B,) of a `WindowSource` + the batch's generator -> what `BatchTransform`
+    applies, for all B windows at once (`batch_sampling`; no loop over windows or frames).
 
-    Why split the work: NumPy pays ~µs per call whatever the array size, so the maths (6D to
-    matrices, slerp, mirror, rotations, noise) runs once per *batch* in `BatchTransform`, ~10x
-    faster than per window; this per-window step only draws the window's random choices (with
-    the window's own generator, so results do not depend on batching or workers) and gathers its
-    source frames. Output (float32 unless noted):
-      rot6d_0, rot6d_1 (T, J, 6) and w (T,): frame t = slerp(rot6d_0[t], rot6d_1[t], w[t])
-        (time-warp at a random speed; time reversal is an index reversal here);
-      root (T, 3) root translation (already interpolated); valid (T,), mask (T,);
-      mirror () 1.0 = mirror this window; yaw () angle (rad); camera (3,) depth, x2d, y2d of the
-      placement (camera mode only); eps (T, J, 3) rotation noise + joint perturbation.
+    Each window's span, timing (time-warp speed, reversal), mirror, yaw, [camera placement],
+    rotation noise + joint perturbation and frame mask are drawn from the one per-batch
+    generator, and its source frames gathered with one fancy index into the store's arrays.
+    Output (float32 unless noted):
+      rot6d_0, rot6d_1 (B, T, J, 6) and w (B, T): frame t = slerp(rot6d_0[t], rot6d_1[t], w[t]);
+      root (B, T, 3) root translation (already interpolated); valid (B, T), mask (B, T);
+      mirror (B,) 1.0 = mirror this window; yaw (B,) angle (rad); camera (B, 3) depth, x2d, y2d
+      of the placement (camera mode only); eps (B, T, J, 3) axis-angle perturbation, or None.
     """
 
-    def __init__(self, window: int, aug_cfg: AugmentConfig, mask_cfg: MaskConfig, *,
+    def __init__(self, source: WindowSource, aug_cfg: AugmentConfig, mask_cfg: MaskConfig, *,
                  num_joints: int, camera: bool = False, can_mirror: bool = True,
                  frame_step: int = 1):
-        self.T = int(window)
+        self.source = source
+        self.T = source.window
         self.frame_step = int(frame_step)  # playback speed factor: every k-th frame
         self.J = int(num_joints)
         self.aug = aug_cfg
@@ -219,53 +222,50 @@ class WindowTransform:
         self.camera = camera
         self.can_mirror = can_mirror and aug_cfg.mirror
 
-    def _times(self, rng, L: int, offset: int) -> tuple[float, float, int]:
-        """(start time in the span, speed, number of valid frames)."""
-        T, a = self.T, self.aug
-        if L < T:  # short sequence: as is, padded
-            return 0.0, 1.0, L
-        speed = float(self.frame_step)
-        if a.time_warp and rng.random() < a.time_warp_prob:
-            speed *= math.exp(rng.uniform(math.log(a.speed_min), math.log(a.speed_max)))
-        speed = min(speed, (L - 1) / max(T - 1, 1))  # cannot play faster than the span allows
-        t0 = min(float(offset), (L - 1) - speed * (T - 1))
-        if speed == self.frame_step:
-            t0 = float(int(round(t0)))  # stay on frames: exact copies
-        return max(t0, 0.0), speed, T
-
-    def __call__(self, element: dict, rng: np.random.Generator) -> dict:
-        T, a = self.T, self.aug
-        rot6d, root = element["rot6d"], element["root"]
-        L = rot6d.shape[0]
-        t0, speed, nvalid = self._times(rng, L, int(element["offset"]))
-        if nvalid == T:
-            i0, i1, w = aug_lib.warp_indices(T, speed, t0, L)
-        else:  # pad by repeating the last frame
-            i0 = i1 = np.minimum(np.arange(T), nvalid - 1)
-            w = np.zeros(T, np.float32)
-        if a.reverse and rng.random() < a.reverse_prob:
-            # reversed playback = the same resampled frames in reverse order
-            r = aug_lib.time_reverse(np.arange(T), nvalid)
-            i0, i1, w = i0[r], i1[r], w[r]
-        tr = root[i0] + w[:, None] * (root[i1] - root[i0])
-        out = {"rot6d_0": rot6d[i0], "rot6d_1": rot6d[i1], "w": w,
-               "root": tr.astype(np.float32),
-               "mirror": np.float32(self.can_mirror and rng.random() < a.mirror_prob),
-               "yaw": np.float32(np.deg2rad(rng.uniform(-a.yaw_range_deg, a.yaw_range_deg))
-                                 if a.yaw else 0.0)}
+    def __call__(self, indices, rng: np.random.Generator) -> dict:
+        T, a, src = self.T, self.aug, self.source
+        idx = np.asarray(indices, np.int64).reshape(-1)
+        B = idx.shape[0]
+        s, start = src.seq_index[idx], src.starts[idx]
+        n = src.seq_length[s]
+        L = np.minimum(src.context, n)
+        span0 = np.minimum(start, n - L)  # the span [span0, span0 + L) holds the window
+        t0, speed, nvalid = bs.sample_times(rng, L, start - span0, T, a, self.frame_step)
+        rev = (rng.random(B) < a.reverse_prob) if a.reverse else np.zeros(B, bool)
+        i0, i1, w = bs.warp_and_reverse(t0, speed, L, nvalid, T, rev)
+        f0 = (src.seq_start[s] + span0)[:, None]
+        rot, root = src._get_arrays()
+        r0 = np.asarray(root[f0 + i0], np.float32)
+        r1 = np.asarray(root[f0 + i1], np.float32)
+        out = {"rot6d_0": np.asarray(rot[f0 + i0], np.float32),
+               "rot6d_1": np.asarray(rot[f0 + i1], np.float32), "w": w,
+               "root": (r0 + w[..., None] * (r1 - r0)).astype(np.float32),
+               "mirror": ((rng.random(B) < a.mirror_prob) if self.can_mirror
+                          else np.zeros(B, bool)).astype(np.float32),
+               "yaw": (np.deg2rad(rng.uniform(-a.yaw_range_deg, a.yaw_range_deg, B)) if a.yaw
+                       else np.zeros(B)).astype(np.float32)}
         if self.camera:
             if a.random_placement:
-                cam = [rng.uniform(a.depth_min, a.depth_max),
-                       *rng.uniform(-a.image_extent, a.image_extent, size=2)]
+                cam = np.concatenate([rng.uniform(a.depth_min, a.depth_max, (B, 1)),
+                                      rng.uniform(-a.image_extent, a.image_extent, (B, 2))], 1)
             else:
-                cam = [0.5 * (a.depth_min + a.depth_max), 0.0, 0.0]
-            out["camera"] = np.asarray(cam, np.float32)
-        out["eps"], out["mask"] = mask_lib.sample_window_perturbation(rng, T, self.J, nvalid,
-                                                                      self.mask_cfg)
-        valid = np.zeros(T, np.float32)
-        valid[:nvalid] = 1.0
-        out["valid"] = valid
+                cam = np.tile([0.5 * (a.depth_min + a.depth_max), 0.0, 0.0], (B, 1))
+            out["camera"] = cam.astype(np.float32)
+        out["eps"] = bs.sample_eps(rng, B, T, self.J, self.mask_cfg)
+        out["mask"] = bs.sample_masks(rng, nvalid, T, self.mask_cfg)
+        out["valid"] = (np.arange(T)[None, :] < nvalid[:, None]).astype(np.float32)
         return out
+
+
+class TrainBatch:
+    """grain random map (callable(window indices, rng)): `WindowDraws` then `BatchTransform`
+    with the one per-batch generator -> the final batch dict (picklable)."""
+
+    def __init__(self, draws: WindowDraws, transform: "BatchTransform"):
+        self.draws, self.transform = draws, transform
+
+    def __call__(self, indices, rng: np.random.Generator) -> dict:
+        return self.transform(self.draws(indices, rng), rng)
 
     random_map = __call__
 
@@ -319,7 +319,7 @@ class InputEncoder:
 
 
 class BatchTransform:
-    """grain random map (callable(batch, rng)) on a batch of `WindowTransform` outputs: applies
+    """grain random map (callable(batch, rng)) on a batch of `WindowDraws` outputs: applies
     the drawn augmentations and perturbations vectorised over the batch -> the final batch dict.
 
     Order: slerp (time-warp) -> mirror -> yaw -> [camera placement] = clean targets;
@@ -340,13 +340,14 @@ class BatchTransform:
     def clean(self, b: dict) -> tuple[np.ndarray, np.ndarray]:
         """The augmented clean motion (targets) of a batch: (rotmats (B,T,J,3,3), root (B,T,3))."""
         off = self.encoder.offsets[0]
-        R = npr.sixd_to_rotmat(b["rot6d_0"])
-        w = b["w"]
-        moving = w > 0  # frames between two source frames (time-warped windows only)
+        B, T, J = b["rot6d_0"].shape[:3]
+        rows = bm.sixd_rows(b["rot6d_0"])
+        moving = b["w"] > 0  # frames between two source frames (time-warped windows only)
         if moving.any():
-            R1 = npr.sixd_to_rotmat(b["rot6d_1"][moving])
-            R[moving] = npr.slerp_rotmat(R[moving], R1, np.broadcast_to(
-                w[moving][:, None], R1.shape[:-2]))
+            cols = (np.flatnonzero(moving.reshape(-1))[:, None] * J + np.arange(J)).reshape(-1)
+            rows[:, cols] = bm.slerp_rows(rows[:, cols], bm.sixd_rows(b["rot6d_1"][moving]),
+                                          np.repeat(b["w"][moving], J))
+        R = bm.from_rows(rows, (B, T, J))
         tr = b["root"]
         flip = b["mirror"] > 0
         if self.mirror_spec is not None and flip.any():
@@ -366,7 +367,14 @@ class BatchTransform:
     def __call__(self, batch: dict, rng: np.random.Generator) -> dict:
         m = self.mask_cfg
         R, tr = self.clean(batch)
-        noisy = mask_lib.apply_rotation_noise(R, batch["eps"]) if np.any(batch["eps"]) else R
+        eps = batch["eps"]
+        noisy = R
+        if eps is not None:  # only the windows that drew a perturbation
+            hit = np.flatnonzero(np.any(eps.reshape(len(eps), -1) != 0, axis=1))
+            noisy = R.copy()
+            Rh = R[hit]  # R @ exp(eps) (`masking.apply_rotation_noise`), as component rows
+            noise = bm.rotvec_rows(np.ascontiguousarray(eps[hit].reshape(-1, 3).T))
+            noisy[hit] = bm.from_rows(bm.matmul_rows(bm.to_rows(Rh), noise), Rh.shape[:-2])
         if m.random_pose:
             noisy, _ = mask_lib.replace_with_other_sequence(rng, noisy, m.random_pose_fraction)
         x = self.encoder(noisy, tr, rng=rng,
@@ -467,14 +475,15 @@ def make_train_dataset(cfg: Config, store, split: str | Sequence[str] | None = N
     _warn_if_all_padded(store, src, split)
     sk = store.skeleton
     mirror_spec = _mirror_spec(store, aug_cfg, up)
-    wt = WindowTransform(window, aug_cfg, mask_cfg, num_joints=sk.num_joints, camera=camera,
-                         can_mirror=mirror_spec is not None, frame_step=data_cfg.frame_step)
+    draws = WindowDraws(src, aug_cfg, mask_cfg, num_joints=sk.num_joints, camera=camera,
+                        can_mirror=mirror_spec is not None, frame_step=data_cfg.frame_step)
     enc = InputEncoder(data_cfg.representation, sk, focal=data_cfg.focal,
                        image_size=data_cfg.image_size)
     bt = BatchTransform(enc, mask_cfg, up_axis=up, mirror_spec=mirror_spec, camera=camera,
                         aug_cfg=aug_cfg)
-    ds = (grain.MapDataset.source(src).seed(int(seed)).shuffle().repeat()
-          .random_map(wt).batch(int(batch_size), drop_remainder=True).random_map(bt))
+    # grain orders window indices; each batch's draws come from grain's per-batch generator
+    ds = (grain.MapDataset.range(len(src)).seed(int(seed)).shuffle().repeat()
+          .batch(int(batch_size), drop_remainder=True).random_map(TrainBatch(draws, bt)))
     if not 0 <= shard_index < shard_count:
         raise ValueError(f"make_train_dataset: shard {shard_index} of {shard_count} does not exist")
     if shard_count > 1:  # lazy: a process computes only its own batches
