@@ -1,5 +1,5 @@
 """How many training steps a recipe needs before PoseBERT beats the input and Savitzky-Golay on
-both demo tasks (denoise and fill of the LAFAN1 test split).
+both demo tasks (denoise and fill of a LAFAN1 split: validation unless told otherwise).
 
     taskset -c 0 python benchmarks/steps_to_win.py --out /tmp/stw_base --steps 4000 --every 250
     taskset -c 0 python benchmarks/steps_to_win.py --out /tmp/stw_gate --steps 4000 --every 250 \
@@ -9,7 +9,8 @@ It trains the `lafan` preset (plus `--set` overrides) exactly as `posebert-jax d
 main model (same loop, validation every `--every` steps, the cosine schedule of the preset's own
 `train.steps`, so step k of this run is step k of a demo run that the time limit stops at k),
 keeping a checkpoint every `--every` steps. Then it scores every checkpoint with the demo's
-evaluation code (`evaluate_sequences` with DENOISE / FILL on the test split) and prints, per
+evaluation code (`evaluate_sequences` with DENOISE / FILL on `--split`, default "val": a recipe
+or a budget is chosen on validation; `--split test` only for the final report) and prints, per
 step: validation loss, denoise MPJPE, fill MPJPE (all frames, missing and visible frames), and
 the demo's pick at that step (the best checkpoint by validation so far, what a demo stopped
 there would report). The last line names the first step whose demo pick beats Savitzky-Golay
@@ -32,7 +33,7 @@ def _visible_mpjpe(r: dict) -> float:
     return (r["mpjpe"] * n - r.get("mpjpe_missing", 0.0) * nm) / max(n - nm, 1.0)
 
 
-def main(argv=None) -> dict:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="work folder (the run goes to OUT/run)")
     p.add_argument("--config", default="lafan")
@@ -43,7 +44,14 @@ def main(argv=None) -> dict:
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     p.add_argument("--json", help="write every number here")
     p.add_argument("--no-progress", action="store_true")
-    a = p.parse_args(argv)
+    p.add_argument("--split", default="val",
+                   help="the split every checkpoint and baseline is scored on (default: %(default)s; "
+                        "test only for a final report, never to pick a recipe)")
+    return p
+
+
+def main(argv=None) -> dict:
+    a = build_parser().parse_args(argv)
 
     from posebert_jax.bench.machine import jax_matmul_peak
     from posebert_jax.common.files import write_json
@@ -69,10 +77,12 @@ def main(argv=None) -> dict:
     trainer, window = res["trainer"], res["config"].data.window
     val = {h["step"]: h["loss"] for h in res["history"] if h["kind"] == "val"}
 
-    test = split_rotmats(store, "test")
+    if a.split not in store.splits:
+        raise SystemExit(f"{store.path}: no split {a.split!r} (it has {', '.join(store.splits)})")
+    scored = split_rotmats(store, a.split)
     sk = store.skeleton
     t_eval = time.perf_counter()
-    base = {name: evaluate_sequences(test, sk, task, methods=("input", "slerp", "savgol"),
+    base = {name: evaluate_sequences(scored, sk, task, methods=("input", "slerp", "savgol"),
                                      full_metrics=False)
             for name, task in (("denoise", DENOISE), ("fill", FILL))}
     ckpt = RunCheckpointer(out / "run", keep=n_ckpt, read_only=True)
@@ -83,7 +93,7 @@ def main(argv=None) -> dict:
         fn = partial(trainer.predict, params)
         r = {"step": step, "val_loss": val.get(step)}
         for name, task in (("denoise", DENOISE), ("fill", FILL)):
-            e = evaluate_sequences(test, sk, task, predict_fn=fn, window=window,
+            e = evaluate_sequences(scored, sk, task, predict_fn=fn, window=window,
                                    methods=("posebert",), full_metrics=False)["posebert"]
             r[name] = e["mpjpe"]
             if name == "fill":
@@ -110,7 +120,8 @@ def main(argv=None) -> dict:
 
     b = {t: {m: round(base[t][m]["mpjpe"], 2) for m in ("input", "slerp", "savgol")} for t in base}
     b["fill_missing"] = {m: round(base["fill"][m]["mpjpe_missing"], 2) for m in ("input", "slerp", "savgol")}
-    print(f"\n{a.config} + {a.set or 'nothing'}: {res['steps']} steps, {res['seconds']:.0f} s, "
+    print(f"\n{a.config} + {a.set or 'nothing'}, scored on the {a.split!r} split: "
+          f"{res['steps']} steps, {res['seconds']:.0f} s, "
           f"{res['ms_per_step']:.1f} ms/step (validation + checkpoints included); "
           f"1-core-pinned? see taskset; jitted 4096^3 fp32 matmul {peak:.1f} GFLOP/s; eval {eval_s:.0f} s")
     print(f"baselines: denoise input {b['denoise']['input']} / SG {b['denoise']['savgol']}; "
@@ -127,7 +138,7 @@ def main(argv=None) -> dict:
               f"{'yes' if r['pick_beats_sg_and_input'] else 'no'} |")
     print(f"\nfirst step whose demo pick beats Savitzky-Golay and the input on both tasks: "
           f"{first_win if first_win is not None else 'none within ' + str(res['steps'])}")
-    result = {"config": a.config, "overrides": a.set, "steps": res["steps"],
+    result = {"config": a.config, "overrides": a.set, "split": a.split, "steps": res["steps"],
               "seconds": round(res["seconds"], 1), "ms_per_step": round(res["ms_per_step"], 2),
               "matmul_peak_gflops": round(peak, 1), "schedule_steps": horizon,
               "baselines": b, "rows": rows, "first_win_step": first_win,

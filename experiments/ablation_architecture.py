@@ -14,6 +14,10 @@ encoding 54.8 / 64.0 / 80.8; w/o shared regressor 54.0 / 65.0 / 81.0; 2 iteratio
 / 80.5; 4 iterations 53.4 / 64.2 / 80.5; Transformer + Regressor (at the end) 54.5 / 65.2 /
 80.7 (from the "additional ablation" table).
 """
+# The split the sweep scores its points on: every choice made from a study is made on
+# validation; the test split is for the final report only (the numbers quoted above were
+# measured on the test split).
+SPLIT = "val"
 BASE = "lafan"
 FIXED = {"train.steps": 1200, "train.eval_every": 200, "ckpt.every": 400}
 ROWS = {

@@ -11,6 +11,10 @@ Paper (Table "Ablation on the PoseBERT hyperparameters", PA-MPJPE mm on 3DPW / M
 MuPoTS-3D, D=512, AMASS): L=1 54.5 / 67.0 / 81.2, L=2 53.9 / 65.5 / 81.0, L=4 53.2 / 63.8 /
 79.9, L=8 53.4 / 63.3 / 79.8: gains up to L=4, then flat.
 """
+# The split the sweep scores its points on: every choice made from a study is made on
+# validation; the test split is for the final report only (the numbers quoted above were
+# measured on the test split).
+SPLIT = "val"
 BASE = "lafan"
 FIXED = {"train.steps": 1200, "train.eval_every": 200, "ckpt.every": 400}
 AXES = {"model.depth": [1, 2, 4, 8]}

@@ -12,6 +12,10 @@ MPI-INF-3DHP / MuPoTS-3D): 30 fps 53.2 / 63.8 / 80.3, 15 fps 53.4 / 63.4 / 80.4,
 54.0 / 64.5 / 80.5, 3.75 fps 55.0 / 66.0 / 81.0: a longer time span does not help, and at
 3.75 fps it hurts.
 """
+# The split the sweep scores its points on: every choice made from a study is made on
+# validation; the test split is for the final report only (the numbers quoted above were
+# measured on the test split).
+SPLIT = "val"
 BASE = "lafan"
 FIXED = {"train.steps": 1200, "train.eval_every": 200, "ckpt.every": 400}
 AXES = {"data.frame_step": [1, 2, 4, 8]}

@@ -18,6 +18,10 @@ paper evaluates on a video model's noisy estimates with every frame present, whi
 tasks are synthetic noise and dropped frames on held-out MoCap: a model never shown noise or
 masking learns the identity, so expect much larger differences here than in the paper.
 """
+# The split the sweep scores its points on: every choice made from a study is made on
+# validation; the test split is for the final report only (the numbers quoted above were
+# measured on the test split).
+SPLIT = "val"
 BASE = "lafan"
 FIXED = {"train.steps": 1200, "train.eval_every": 200, "ckpt.every": 400,
          "mask.random_pose": False, "mask.noise": False, "mask.noise_prob": 1.0,

@@ -14,6 +14,10 @@ MPI-INF-3DHP / MuPoTS-3D; default 0%): random poses 5% 53.2 / 63.5 / 80.0, 10% 5
 10% 53.4 / 63.6 / 80.2, 20% 53.3 / 64.9 / 81.0, 40% 55.8 / 70.0 / 83.0: small gains at 5%,
 losses at 40%.
 """
+# The split the sweep scores its points on: every choice made from a study is made on
+# validation; the test split is for the final report only (the numbers quoted above were
+# measured on the test split).
+SPLIT = "val"
 BASE = "lafan"
 FIXED = {"train.steps": 1200, "train.eval_every": 200, "ckpt.every": 400,
          "mask.mask_lower": 0.125, "mask.mask_upper": 0.125, "mask.noise": True,

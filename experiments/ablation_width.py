@@ -10,6 +10,10 @@ Paper (Table "Ablation on the PoseBERT hyperparameters", PA-MPJPE mm on 3DPW / M
 MuPoTS-3D, L=4, AMASS): D=128 55.6 / 69.4 / 82.0, D=256 53.7 / 64.0 / 80.4, D=512 53.2 / 63.8 /
 79.9, D=1024 53.4 / 62.9 / 79.9: gains up to 512, then flat.
 """
+# The split the sweep scores its points on: every choice made from a study is made on
+# validation; the test split is for the final report only (the numbers quoted above were
+# measured on the test split).
+SPLIT = "val"
 BASE = "lafan"
 FIXED = {"train.steps": 1200, "train.eval_every": 200, "ckpt.every": 400}
 AXIS = "model.dim"

@@ -10,6 +10,10 @@ Paper (Table "Ablation on the PoseBERT hyperparameters", PA-MPJPE mm on 3DPW / M
 MuPoTS-3D): T=8 53.9 / 65.2 / 79.8, T=16 53.2 / 63.8 / 79.9, T=32 53.4 / 63.6 / 80.3,
 T=64 53.3 / 63.7 / 80.4: T=16 is enough, longer windows bring nothing.
 """
+# The split the sweep scores its points on: every choice made from a study is made on
+# validation; the test split is for the final report only (the numbers quoted above were
+# measured on the test split).
+SPLIT = "val"
 BASE = "lafan"
 FIXED = {"train.steps": 1200, "train.eval_every": 200, "ckpt.every": 400}
 AXES = {"data.window": [8, 16, 32, 64]}

@@ -4,8 +4,9 @@
     posebert-jax sweep experiments/lafan_levers.py --print-commands
 
 Each variant = the `lafan` preset + overrides, trained for the same number of steps on the
-train split, best checkpoint by val, then scored on the held-out test split (denoise with
-0.05 rad noise, fill 30% dropped frames; MPJPE mm). The runner writes results.md / .csv;
+train split, best checkpoint by val, then scored on SPLIT (validation: a lever is chosen there;
+denoise with 0.05 rad noise, fill 30% dropped frames; MPJPE mm). The tables below were measured
+on the test split; rerun on validation before choosing from them. The runner writes results.md / .csv;
 finished variants are skipped on a rerun, interrupted ones resume. (Work dirs are named after
 the overrides, hashed since they are long; `--only` also takes the variant names below.)
 
@@ -31,7 +32,7 @@ At 1200 steps nothing overfits yet, so augmentation shows no effect here; the de
 preset for 5000 steps (best validation step near the end, see its report).
 
 visible_gate_small (= the lafan preset since session 3) was measured with
-benchmarks/steps_to_win.py instead (the demo's 5000-step cosine schedule, checkpoints every 250
+benchmarks/steps_to_win.py instead (`--split test`; the demo's 5000-step cosine schedule, checkpoints every 250
 steps, the best-by-validation pick a demo stopped there would report; 1 core of a 2-core Xeon):
 
 | steps | noise_conditioning_small: denoise / fill (visible frames) | visible_gate_small |
@@ -45,6 +46,10 @@ The gate keeps clean visible frames within 0.1 mm of their input; the fill task'
 frames get worse (28-30 mm against 26-28 at the same steps; slerp 26.0), so slerp still fills
 best overall (7.8).
 """
+# The split the sweep scores its points on: every choice made from a study is made on
+# validation; the test split is for the final report only (the numbers quoted above were
+# measured on the test split).
+SPLIT = "val"
 # The starting point: the paper's recipe (12.5% average block masking, 0.05 rad noise on every
 # window, 10% random poses, rotation loss only) on a D=256 model that regresses from its input
 # (the measured lever), masked frames copied from the nearest visible one. The preset's later

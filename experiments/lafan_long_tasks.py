@@ -3,14 +3,16 @@
 
     posebert-jax sweep experiments/lafan_long_tasks.py [--jobs 2]     # runs/sweeps/lafan_long_tasks/
     posebert-jax sweep experiments/lafan_long_tasks.py --print-commands
-    # then every task, the variants side by side (same test windows and draws):
+    # then every task, the variants side by side (same validation windows and draws):
     cd runs/sweeps/lafan_long_tasks && posebert-jax evaluate --workdir model.extrapolate=0.0 \
-        --compare tail=mask.tail_prob=0.3,model.extrapolate=0.0 ext=base ... --no-report
+        --splits val --compare tail=mask.tail_prob=0.3,model.extrapolate=0.0 ext=base ... --no-report
 
 The base point is the preset as it is now (`model.extrapolate=0.8`) at 3,000 steps; the others
 turn the extrapolation off, as the preset was when they were measured.
 
-The sweep's own table scores denoise / fill; `evaluate --compare` gives the rest. Measured on one
+The sweep's own table scores denoise / fill on SPLIT (validation, where a lever is chosen);
+`evaluate --splits val --compare` gives the rest. The table below was measured on the test split
+(`--splits test`); rerun on validation before choosing from it. Measured on one
 core of a 2-core Xeon (3,000 steps each, ~11 min; 1 seed; MPJPE mm of the h-th future frame
 after 15 observed ones, 108 test windows; in-betweening L2P / Interpolation's, 27 windows):
 
@@ -36,6 +38,10 @@ the interpolated root score 0.40x / 0.42x at 15 / 30), and minutes of MoCap do n
 30-frame transitions of an unseen clip. The bi-GRU is within the spread of PoseBERT on
 in-betweening and behind it on short-horizon future prediction.
 """
+# The split the sweep scores its points on: every choice made from a study is made on
+# validation; the test split is for the final report only (the numbers quoted above were
+# measured on the test split).
+SPLIT = "val"
 BASE = "lafan_long"
 FIXED = {"train.steps": 3000, "train.eval_every": 250}
 

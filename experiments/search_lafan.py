@@ -11,6 +11,10 @@ trial whose curve is worse than the median of earlier trials at the same step. T
 the best validation loss (OBJECTIVE; e.g. "test_fill:mpjpe" would select on test scores, which is
 not what a held-out test split is for).
 """
+# The split the sweep scores its points on: every choice made from a study is made on
+# validation; the test split is for the final report only (the numbers quoted above were
+# measured on the test split).
+SPLIT = "val"
 BASE = "lafan"
 FIXED = {"train.steps": 1500, "train.eval_every": 150, "ckpt.every": 500}
 SEARCH = {

@@ -11,6 +11,10 @@ prefer `--jobs` there; vmap is meant for accelerators). Read an ablation's gap a
 spread. Not in the paper (it reports
 single runs).
 """
+# The split the sweep scores its points on: every choice made from a study is made on
+# validation; the test split is for the final report only (the numbers quoted above were
+# measured on the test split).
+SPLIT = "val"
 BASE = "lafan"
 FIXED = {"train.steps": 1200, "train.eval_every": 200, "ckpt.every": 400}
 AXES = {"optim.lr": [1e-3, 2e-3], "train.seed": [0, 1, 2, 3]}

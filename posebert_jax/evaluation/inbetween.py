@@ -10,6 +10,9 @@ on global positions normalised by the mean / std of the training set's windows (
 Zero-Velocity (hold the last context frame) and Interpolation (slerp the local rotations, lerp
 the root) baselines on the same windows. PoseBERT sees the context and the target frame, the
 rest masked; it regresses rotations only, so its root path is the interpolation's lerp.
+Quaternion signs as in that code: every track continuous in time, a prediction's starting from
+the context, and no per-frame flip toward the ground truth (a joint turned more than 180 degrees
+away counts as far); the sign-aligned scores are reported beside them as `*_aligned`.
 """
 from __future__ import annotations
 
@@ -103,14 +106,42 @@ def lafan_position_stats(sequences, roots, skeleton: Skeleton, *, window: int = 
     return P.mean(0), np.where(std > 1e-8, std, 1.0)  # a constant coordinate: left unscaled
 
 
+def _continuous_from(q: np.ndarray, ref: np.ndarray, anchor: int) -> np.ndarray:
+    """(W, L, J, 4) quaternions made continuous in time, each (window, joint) track signed so
+    that frame `anchor` agrees with `ref`'s: the signs the benchmark's predictions carry (its
+    slerp starts at the last context frame's quaternion and moves continuously from there)."""
+    q = q.copy()
+    dots = np.sum(q[:, 1:] * q[:, :-1], -1)
+    q[:, 1:] *= np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=1)[..., None]
+    flip = np.sum(q[:, anchor] * ref[:, anchor], -1) < 0              # (W, J)
+    return np.where(flip[:, None, :, None], -q, q)
+
+
+def _l2q_as_released(q: np.ndarray, gt_q: np.ndarray) -> float:
+    """L2Q with no sign alignment: mean over windows and frames of the per-frame L2 norm over
+    all joints' quaternion components (the benchmark's released code)."""
+    return float(np.mean(np.sqrt(np.sum((q - gt_q) ** 2, axis=(-2, -1)))))
+
+
 def _transition_scores(rot, root, gt_q, gt_P, skeleton, trans, mean, std) -> dict:
+    """Scores of one method over the transition frames. ``l2q`` / ``npss``: the benchmark's
+    released convention (quaternions continuous in time from the context, never flipped per
+    frame toward the ground truth); ``l2q_aligned`` / ``npss_aligned``: each frame's
+    quaternion flipped to the ground truth's hemisphere first, which can only lower them."""
     G, P = npr.forward_kinematics(rot, skeleton.offsets, skeleton.parents, root)
-    q = metrics.align_quat_signs(npr.rotmat_to_quat(G), gt_q)
+    q = npr.rotmat_to_quat(G)
+    q_released = _continuous_from(q, gt_q, trans.start - 1)
+    q_aligned = metrics.align_quat_signs(q, gt_q)
     W, n = len(rot), trans.stop - trans.start
-    return {"l2q": float(metrics.l2q(q[:, trans], gt_q[:, trans])),
+
+    def flat(x):
+        return x[:, trans].reshape(W, n, -1)
+    return {"l2q": _l2q_as_released(q_released[:, trans], gt_q[:, trans]),
             "l2p": float(metrics.l2p(P[:, trans], gt_P[:, trans], mean, std)),
-            "npss": metrics.npss(gt_q[:, trans].reshape(W, n, -1), q[:, trans].reshape(W, n, -1)),
-            "mpjpe": 1000.0 * float(metrics.mpjpe(P[:, trans], gt_P[:, trans]))}
+            "npss": metrics.npss(flat(gt_q), flat(q_released)),
+            "mpjpe": 1000.0 * float(metrics.mpjpe(P[:, trans], gt_P[:, trans])),
+            "l2q_aligned": float(metrics.l2q(q_aligned[:, trans], gt_q[:, trans])),
+            "npss_aligned": metrics.npss(flat(gt_q), flat(q_aligned))}
 
 
 def inbetween(test_sequences, test_roots, train_sequences, train_roots, skeleton: Skeleton,
@@ -119,9 +150,11 @@ def inbetween(test_sequences, test_roots, train_sequences, train_roots, skeleton
               forward_axis=(0.0, 1.0, 0.0), stats=None) -> dict:
     """The LAFAN1 transition benchmark (see the module docstring) on our splits.
 
-    Returns {"rows": [{"length", "posebert": {"l2q", "l2p", "npss", "mpjpe"} or None,
-    "interp": {...}, "zero_vel": {...}}], "windows", "not_measurable": [...], ...}; mpjpe in mm
-    on global positions (root trajectory included)."""
+    Returns {"rows": [{"length", "posebert": {"l2q", "l2p", "npss", "mpjpe", "l2q_aligned",
+    "npss_aligned"} or None, "interp": {...}, "zero_vel": {...}}], "windows", "not_measurable":
+    [...], ...}; mpjpe in mm on global positions (root trajectory included); l2q / npss as the
+    benchmark's released code computes them, the *_aligned ones with per-frame sign alignment
+    (see `_transition_scores`)."""
     rot, root = lafan_windows(test_sequences, test_roots, window, offset)
     if rot is None:
         raise ValueError(f"tasks.inbetween: no test sequence longer than {window} frames")
@@ -160,4 +193,6 @@ def inbetween(test_sequences, test_roots, train_sequences, train_roots, skeleton
     return {"rows": rows, "windows": int(len(rot)), "not_measurable": skipped,
             "protocol": f"{window}-frame windows every {offset}, {n_past} context frames, one "
                         "target frame; L2P normalised by the train split's 50-frame windows "
-                        "every 20; PoseBERT's root path = linear interpolation"}
+                        "every 20; PoseBERT's root path = linear interpolation; L2Q / NPSS without "
+                        "per-frame quaternion sign alignment (the released code), aligned ones "
+                        "beside them"}

@@ -5,6 +5,9 @@ paper's shape, the evaluation goals met or not) and plots (matplotlib, Agg backe
     per_frame.png       per-frame MPJPE along a test sequence (noise + dropped frames shaded)
     future.png          MPJPE vs future horizon, from noisy and from clean observations
     skeleton_strip.png  input / PoseBERT / ground truth skeletons at a few missing frames
+    animation.gif       a few seconds of the test split under both tasks (denoise, fill): ground
+                        truth, input, Savitzky-Golay and PoseBERT side by side (`animation`), when
+                        the results carry its material (`_plot["animation"]`, `animation.task_clips`)
 """
 from __future__ import annotations
 
@@ -18,7 +21,7 @@ from posebert_jax.common.files import atomic_write
 from posebert_jax.evaluation.evaluate import format_table
 
 REPORT_FILES = ("report.json", "report.md", "drop_curve.png", "per_frame.png", "future.png",
-                "skeleton_strip.png")
+                "skeleton_strip.png", "animation.gif")
 METHOD_STYLE = {  # label, colour, line style
     "posebert": ("PoseBERT", "C0", "-"), "nearest": ("nearest (input)", "C3", ":"),
     "input": ("input (nearest fill)", "C3", ":"), "slerp": ("slerp fill", "C2", "--"),
@@ -140,21 +143,26 @@ def future_table(rows, extra=()) -> str:
 
 
 def inbetween_table(rows, extra=()) -> str:
+    """L2Q / L2P / NPSS / MPJPE per transition length; L2Q and NPSS as the benchmark's released
+    code computes them, and with per-frame sign alignment beside them where the rows carry it."""
     lengths = [r["length"] for r in rows]
-    head = ("| method | " + " | ".join(f"L2Q {n}" for n in lengths) + " | "
-            + " | ".join(f"L2P {n}" for n in lengths) + " | "
-            + " | ".join(f"NPSS {n}" for n in lengths) + " | "
-            + " | ".join(f"MPJPE {n} (mm)" for n in lengths) + " |")
-    lines = [head, "|---|" + "---|" * (4 * len(lengths))]
-    for m in ("zero_vel", "interp", "posebert") + tuple(extra):
+    methods = ("zero_vel", "interp", "posebert") + tuple(extra)
+    keys = [("l2q", 2, "L2Q {}"), ("l2p", 2, "L2P {}"), ("npss", 4, "NPSS {}"),
+            ("mpjpe", 1, "MPJPE {} (mm)")]
+    if any("l2q_aligned" in (r.get(m) or {}) for r in rows for m in methods):
+        keys += [("l2q_aligned", 2, "L2Q {} aligned"), ("npss_aligned", 4, "NPSS {} aligned")]
+    head = "| method | " + " | ".join(name.format(n) for _, _, name in keys for n in lengths) + " |"
+    lines = [head, "|---|" + "---|" * (len(keys) * len(lengths))]
+    for m in methods:
         cells = []
-        for key, nd in (("l2q", 2), ("l2p", 2), ("npss", 4), ("mpjpe", 1)):
+        for key, nd, _ in keys:
             cells += [_f((r.get(m) or {}).get(key), nd) for r in rows]
         lines.append(f"| {style(m, extra)[0]} | " + " | ".join(cells) + " |")
     for m in ("zero_vel", "interp"):
         pub = PUBLISHED_L2P[m]
-        cells = ["" for _ in lengths] + [_f(pub.get(n), 2) if n in pub else "" for n in lengths] \
-            + ["" for _ in lengths] * 2
+        cells = []
+        for key, _, _ in keys:
+            cells += [_f(pub.get(n), 2) if key == "l2p" and n in pub else "" for n in lengths]
         lines.append(f"| {METHOD_STYLE[m][0]} (published, official split) | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -208,7 +216,9 @@ def markdown(res: dict, title: str = "PoseBERT evaluation") -> str:
                 f"{info.get('windows', '?')} windows; {info.get('protocol', '')}. The published "
                 "rows are on the official split (subject 5, thousands of windows), ours on our "
                 "test split: compare ratios, not values. Not measurable with this model's window: "
-                f"{info.get('not_measurable') or 'none'}.", ""]
+                f"{info.get('not_measurable') or 'none'}. L2Q / NPSS follow the benchmark's released "
+                "code (no per-frame quaternion sign alignment); the `aligned` columns flip each "
+                "frame's quaternions toward the ground truth's first, which can only lower them.", ""]
     if res.get("mpvpe"):
         mp = res["mpvpe"]
         out += ["## MPVPE (mm, body-model vertices)", "",
@@ -218,6 +228,9 @@ def markdown(res: dict, title: str = "PoseBERT evaluation") -> str:
                                                    if k not in ("vertices", "task")) + " |", ""]
     out += ["## Along a test sequence", "", "![per-frame](per_frame.png)", "",
             "![skeletons](skeleton_strip.png)", ""]
+    if res.get("animation"):
+        out += ["## Animation (denoise and fill rows: ground truth, input, Savitzky-Golay, "
+                "PoseBERT)", "", f"![animation]({res['animation']['file']})", ""]
     return "\n".join(out)
 
 
@@ -368,6 +381,11 @@ def write_report(res: dict, out_dir, *, title: str = "PoseBERT evaluation", forc
     data["goals"] = goals(data)
     if example is not None:
         data["per_frame_example"] = example["per_frame"]
+        if example.get("animation") is not None:
+            from posebert_jax.evaluation.animation import render_task_clips
+            info = render_task_clips(example["animation"], out / "animation.gif", up_axis=up_axis)
+            data["animation"] = {"file": "animation.gif", "frames": info["frames"],
+                                 "fps": info["fps"], "size": list(info["size"])}
     atomic_write(out / "report.json", json.dumps(data, indent=2, default=_json_default) + "\n")
     extra = compared_labels(data)
     if data.get("drop_curve"):
