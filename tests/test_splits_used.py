@@ -126,10 +126,24 @@ def test_steps_to_win_scores_the_split_it_is_given():
     assert calls and all(ast.unparse(c.args[1]) == "a.split" for c in calls)
 
 
-@pytest.mark.xfail(strict=True, reason="posebert_jax/sweeps (not this test's area) scores every "
-                   "point on ('test',) and ignores a study's SPLIT: sweeps.results.score_workdir "
-                   "and the worker need the study's split; drop this marker when they do")
 def test_the_sweep_scores_a_study_on_its_split():
     from posebert_jax.sweeps.results import score_workdir
     default = inspect.signature(score_workdir).parameters["splits"].default
     assert "test" not in default
+
+
+def test_a_sweep_point_is_scored_on_its_studys_split(tmp_path):
+    from posebert_jax.sweeps.runner import group_command, point_command
+    from posebert_jax.sweeps.studies import StudyError, load_study
+    path = tmp_path / "s.py"
+    path.write_text('BASE = "tiny"\ndef get_sweep():\n    return [{"model.depth": 1}]\nSPLIT = "val"\n')
+    study = load_study(path)
+    assert study.split == "val"
+    cmd = point_command(study.base, tmp_path / "p", {}, [], split=study.split)
+    assert cmd[cmd.index("--split") + 1] == "val"
+    assert group_command(study.base, [], split="val")[-3:-2] == ["val"]
+    path.write_text('BASE = "tiny"\ndef get_sweep():\n    return [{"model.depth": 1}]\n')
+    assert load_study(path).split == "val"  # a study that says nothing is scored on validation
+    path.write_text('BASE = "tiny"\ndef get_sweep():\n    return [{"model.depth": 1}]\nSPLIT = 3\n')
+    with pytest.raises(StudyError, match="SPLIT"):
+        load_study(path)

@@ -148,7 +148,7 @@ def test_run_skip_resume_and_a_failing_point(store_path, tmp_path):
     log = (out / sweeps.point_name(other) / sweeps.LOG_FILE).read_text()
     assert "at step 3" in log  # resumed, not restarted
     res = json.loads((out / sweeps.point_name(other) / sweeps.RESULT_FILE).read_text())
-    assert res["steps"] == 6 and res["scores"]["test_fill"]["posebert"]["mpjpe"] > 0
+    assert res["steps"] == 6 and res["scores"]["val_fill"]["posebert"]["mpjpe"] > 0
 
     mtime = (out / sweeps.point_name(good) / sweeps.RESULT_FILE).stat().st_mtime
     again = {s.name: s.status for s in sweeps.run_study(study, out, jobs=1, progress=False,
@@ -164,9 +164,9 @@ def test_run_skip_resume_and_a_failing_point(store_path, tmp_path):
 # --------------------------------------------------------------------------- aggregation
 def _fake_result(wd: Path, point: dict, den: float, fill: float, val: float):
     wd.mkdir(parents=True)
-    scores = {"test_denoise": {"input": {"mpjpe": 48.6}, "savgol": {"mpjpe": 24.9},
+    scores = {"val_denoise": {"input": {"mpjpe": 48.6}, "savgol": {"mpjpe": 24.9},
                                "posebert": {"mpjpe": den, "pa_mpjpe": den / 2, "accel": 1.5}},
-              "test_fill": {"input": {"mpjpe": 11.7}, "savgol": {"mpjpe": 12.4},
+              "val_fill": {"input": {"mpjpe": 11.7}, "savgol": {"mpjpe": 12.4},
                             "posebert": {"mpjpe": fill, "mpjpe_missing": 2 * fill, "accel": 0.5}}}
     (wd / sweeps.RESULT_FILE).write_text(json.dumps(
         {"point": point, "steps": 1000, "best_step": 800, "best_val_loss": val,

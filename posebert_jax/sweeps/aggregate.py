@@ -29,24 +29,26 @@ def _result_row(study: Study, point: dict, workdir: Path) -> dict:
         if (workdir / LOG_FILE).exists():
             row["status"] = "failed or running"
         vals = [r for r in metric_rows(workdir) if r.get("kind") == "val"]
-        if vals:  # unfinished: how far it got (validation only; no test scores yet)
+        if vals:  # unfinished: how far it got (validation loss only; not scored yet)
             best = min(vals, key=lambda r: r["loss"])
             row.update(status=f"unfinished (step {vals[-1]['step']})", steps=vals[-1]["step"],
                        best_step=best["step"], best_val_loss=best["loss"])
         return row
     r = read_result(workdir)
     s = r.get("scores", {})
-    den = s.get("test_denoise", {}).get("posebert", {})
-    fil = s.get("test_fill", {}).get("posebert", {})
+    den = s.get(f"{study.split}_denoise", {}).get("posebert", {})
+    fil = s.get(f"{study.split}_fill", {}).get("posebert", {})
     row.update(status="done", steps=r.get("steps"), best_step=r.get("best_step"),
                best_val_loss=r.get("best_val_loss"), denoise_mpjpe=den.get("mpjpe"),
                denoise_pa_mpjpe=den.get("pa_mpjpe"), denoise_accel=den.get("accel"),
                fill_mpjpe=fil.get("mpjpe"), fill_missing_mpjpe=fil.get("mpjpe_missing"),
                fill_accel=fil.get("accel"), ms_per_step=r.get("ms_per_step"),
                wall_seconds=r.get("wall_seconds"))
-    for split_task, key in (("test_denoise", "input_denoise_mpjpe"), ("test_fill", "input_fill_mpjpe")):
+    for split_task, key in ((f"{study.split}_denoise", "input_denoise_mpjpe"),
+                            (f"{study.split}_fill", "input_fill_mpjpe")):
         row[key] = s.get(split_task, {}).get("input", {}).get("mpjpe")
-    for split_task, key in (("test_denoise", "savgol_denoise_mpjpe"), ("test_fill", "savgol_fill_mpjpe")):
+    for split_task, key in ((f"{study.split}_denoise", "savgol_denoise_mpjpe"),
+                            (f"{study.split}_fill", "savgol_fill_mpjpe")):
         row[key] = s.get(split_task, {}).get("savgol", {}).get("mpjpe")
     for col, v in study.paper.get(row["label"], {}).items():
         row[f"paper {col}"] = v
@@ -64,12 +66,12 @@ def collect_results(study: Study, out: str | Path, *, score_missing: bool = Fals
     for p in study.points:
         wd = out / point_name(p)
         if score_missing and not (wd / RESULT_FILE).exists() and trained_to_the_end(wd):
-            _score_only(wd, p)
+            _score_only(study, wd, p)
         rows.append(_result_row(study, p, wd))
     return rows
 
 
-def _score_only(workdir: Path, point: dict) -> None:
+def _score_only(study: Study, workdir: Path, point: dict) -> None:
     """The sweep result of a dir trained outside the sweep, from its metrics log and scores."""
     from posebert_jax.training.workdir import read_metrics
     cfg = json.loads((workdir / "config.json").read_text())
@@ -81,7 +83,8 @@ def _score_only(workdir: Path, point: dict) -> None:
         "best_step": best["step"] if best else None,
         "best_val_loss": best["loss"] if best else None,
         "last_val_loss": vals[-1]["loss"] if vals else None, "ms_per_step": None,
-        "wall_seconds": None, "scores": score_workdir(workdir), "config_name": cfg.get("name")})
+        "wall_seconds": None, "scores": score_workdir(workdir, splits=(study.split,)),
+        "config_name": cfg.get("name")})
 
 
 def _fmt(v, digits=1) -> str:
@@ -100,7 +103,7 @@ def format_markdown(study: Study, rows: list[dict]) -> str:
                         key=lambda k: [k for r in rows for k in r].index(k))
     head = ["point", "steps", "best val loss", "denoise MPJPE", "denoise accel", "fill MPJPE",
             "fill MPJPE (missing)", "ms/step", "wall s", *paper_cols]
-    lines = [f"Study `{study.name}` ({study.path}); test split, MPJPE in mm (root at the origin), "
+    lines = [f"Study `{study.name}` ({study.path}); {study.split} split, MPJPE in mm (root at the origin), "
              "best checkpoint by validation loss.", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -116,7 +119,7 @@ def format_markdown(study: Study, rows: list[dict]) -> str:
     done = [r for r in rows if r["status"] == "done" and r.get("input_denoise_mpjpe") is not None]
     if done:
         r = done[0]
-        lines += ["", f"Reference on the same test split: input denoise {_fmt(r['input_denoise_mpjpe'])}"
+        lines += ["", f"Reference on the same {study.split} split: input denoise {_fmt(r['input_denoise_mpjpe'])}"
                       f" / fill {_fmt(r['input_fill_mpjpe'])} mm, Savitzky-Golay "
                       f"{_fmt(r['savgol_denoise_mpjpe'])} / {_fmt(r['savgol_fill_mpjpe'])} mm."]
     return "\n".join(lines) + "\n"
@@ -170,7 +173,7 @@ def plot_axis(study: Study, rows: list[dict], path: Path) -> Path | None:
     elif len(set(xs)) > 2 and min(xs) > 0 and max(xs) / min(xs) >= 8:
         ax.set_xscale("log", base=2)
     ax.set_xlabel(axis if numeric else "point")
-    ax.set_ylabel("test MPJPE (mm)")
+    ax.set_ylabel(f"{study.split} MPJPE (mm)")
     ax.set_title(study.name)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)

@@ -108,8 +108,8 @@ def _dilated_predict(predict, step: int):
     return fn
 
 
-def score_workdir(workdir: str | Path, *, splits=("test",)) -> dict:
-    """Test-split denoise / fill metrics of a trained work dir (best checkpoint), for tables.
+def score_workdir(workdir: str | Path, *, splits=("val",)) -> dict:
+    """Denoise / fill metrics on `splits` (validation by default: a sweep chooses on them) of a trained work dir (best checkpoint), for tables.
 
     Uses evaluate.evaluate_sequences on whole sequences; a model trained on every k-th frame
     (data.frame_step = k) is run on the k interleaved phases of each window of T*k frames, so its

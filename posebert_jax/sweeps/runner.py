@@ -27,18 +27,19 @@ from posebert_jax.sweeps.studies import Study, point_name, point_overrides
 WORKER_MODULE = "posebert_jax.sweeps.worker"
 
 
-def point_command(config: str, workdir: Path, point: dict, overrides: list[str]) -> list[str]:
-    """The argv of the worker process that trains and scores one point in `workdir` (named
-    after the dir)."""
+def point_command(config: str, workdir: Path, point: dict, overrides: list[str], *,
+                  split: str = "val") -> list[str]:
+    """The argv of the worker process that trains one point in `workdir` (named after the dir)
+    and scores it on `split`."""
     return [sys.executable, "-m", WORKER_MODULE, "point", "--config", config,
-            "--workdir", str(workdir), "--name", workdir.name,
+            "--workdir", str(workdir), "--name", workdir.name, "--split", split,
             "--point", json.dumps(point, default=repr), "--set", *overrides]
 
 
-def group_command(config: str, spec: list[dict]) -> list[str]:
+def group_command(config: str, spec: list[dict], *, split: str = "val") -> list[str]:
     """The argv of the worker process that trains one vmapped group: spec = [{"workdir", "name",
     "point", "overrides"}, ...], one entry a member."""
-    return [sys.executable, "-m", WORKER_MODULE, "group", "--config", config,
+    return [sys.executable, "-m", WORKER_MODULE, "group", "--config", config, "--split", split,
             "--spec", json.dumps(spec, default=repr)]
 
 
@@ -141,7 +142,8 @@ def _launch_point(study: Study, point: dict, workdir: Path, extra: list[str],
     name = workdir.name
     workdir.mkdir(parents=True, exist_ok=True)
     log_path = workdir / LOG_FILE
-    cmd = point_command(study.base, workdir, point, point_overrides(study, point, extra))
+    cmd = point_command(study.base, workdir, point, point_overrides(study, point, extra),
+                        split=study.split)
     rc, dt = BUSY_EXIT, 0.0
     for _ in range(_BUSY_TRIES):
         holder = wait_until_free(workdir, _say)
@@ -221,7 +223,7 @@ def _launch_group(study: Study, group: list[dict], out: Path, extra: list[str],
     spec = [{"workdir": str(wd), "name": wd.name, "point": p,
              "overrides": point_overrides(study, p, extra)} for p, wd in zip(group, wds)]
     log_path = wds[0] / LOG_FILE  # the group's one process writes one log, in its first dir
-    rc, dt = _call_logged(group_command(study.base, spec), log_path,
+    rc, dt = _call_logged(group_command(study.base, spec, split=study.split), log_path,
                           f"vmapped group of {len(group)}: {[wd.name for wd in wds]}", env)
     for wd in wds[1:]:
         (wd / LOG_FILE).write_text(f"trained in a vmapped group; log: {log_path}\n")

@@ -177,7 +177,8 @@ def search(study: Study, out: str | Path, *, trials: int, storage: str, extra: l
         if is_finished(wd):
             return _objective_value(study, read_result(wd))
         wd.mkdir(parents=True, exist_ok=True)
-        cmd = point_command(study.base, wd, point, point_overrides(study, point, list(extra)))
+        cmd = point_command(study.base, wd, point, point_overrides(study, point, list(extra)),
+                            split=study.split)
         with (wd / LOG_FILE).open("a") as log:
             proc = start_child(cmd, log, env)
             try:

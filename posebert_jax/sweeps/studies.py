@@ -110,6 +110,8 @@ class Study:
     label_fn: Callable[[dict], str] = default_label
     search: dict | None = None
     objective: str = "best_val_loss"
+    split: str = "val"             # the split its points are scored on (SPLIT; never the test
+                                   # split unless a study says so: choices are made on validation)
 
     def label(self, point: dict) -> str:
         return self.label_fn(point)
@@ -131,6 +133,13 @@ def _line_in(path: Path, e: BaseException) -> str:
     lines = [fr.lineno for fr in traceback.extract_tb(e.__traceback__)
              if Path(fr.filename).resolve() == path.resolve()]
     return f":{lines[-1]}" if lines else ""
+
+
+def _split_of(path: Path, mod) -> str:
+    split = getattr(mod, "SPLIT", "val")
+    if not isinstance(split, str) or not split:
+        raise StudyError(f"{path}: SPLIT must be a split name such as 'val', got {split!r}")
+    return split
 
 
 def load_study(path: str | Path) -> Study:
@@ -170,7 +179,8 @@ def load_study(path: str | Path) -> Study:
                  paper=dict(getattr(mod, "PAPER", {})), axis=getattr(mod, "AXIS", None),
                  label_fn=getattr(mod, "label", default_label),
                  search=getattr(mod, "SEARCH", None),
-                 objective=getattr(mod, "OBJECTIVE", "best_val_loss"))
+                 objective=getattr(mod, "OBJECTIVE", "best_val_loss"),
+                 split=_split_of(path, mod))
 
 
 def point_overrides(study: Study, point: dict, extra: list[str] = ()) -> list[str]:

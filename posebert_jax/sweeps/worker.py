@@ -39,8 +39,8 @@ def _result(name: str, point: dict, overrides: list[str], config: str, res: dict
 
 
 def run_point(config: str, overrides: list[str], workdir: str | Path, *, name: str = "",
-              point: dict | None = None) -> dict:
-    """Trains (or resumes) one point in `workdir`, scores it, writes sweep_result.json."""
+              point: dict | None = None, split: str = "val") -> dict:
+    """Trains (or resumes) one point in `workdir`, scores it on `split`, writes sweep_result.json."""
     from posebert_jax.config.loading import apply_overrides, load_config
     from posebert_jax.training.train import train_and_evaluate
     workdir = Path(workdir)
@@ -48,14 +48,14 @@ def run_point(config: str, overrides: list[str], workdir: str | Path, *, name: s
     cfg = apply_overrides(load_config(config), overrides)
     res = train_and_evaluate(cfg, workdir, progress=False)
     train_s = time.perf_counter() - t0
-    scores = score_workdir(workdir)
+    scores = score_workdir(workdir, splits=(split,))
     result = _result(name or workdir.name, point or {}, overrides, config, res, train_s=train_s,
                      wall_s=time.perf_counter() - t0, scores=scores)
     write_result(workdir, result)
     return result
 
 
-def run_group(config: str, spec: list[dict], *,
+def run_group(config: str, spec: list[dict], *, split: str = "val",
               on_result: Callable[[dict], None] | None = None) -> list[dict]:
     """Trains one vmapped group (spec: see `runner.group_command`) in one program, then scores every member
     and writes its sweep_result.json (`on_result` is called with each as soon as it is written)."""
@@ -71,7 +71,7 @@ def run_group(config: str, spec: list[dict], *,
         wd = Path(m["workdir"])
         wall_s = time.perf_counter() - t0  # measured before this member's scoring
         result = _result(m["name"], m["point"], m["overrides"], config, r, train_s=train_s,
-                         wall_s=wall_s, scores=score_workdir(wd), vmapped_members=len(spec))
+                         wall_s=wall_s, scores=score_workdir(wd, splits=(split,)), vmapped_members=len(spec))
         write_result(wd, result)
         if on_result:
             on_result(result)
@@ -94,9 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     one.add_argument("--name", default="")
     one.add_argument("--point", default="{}")
     one.add_argument("--set", dest="overrides", nargs="*", default=[])
+    one.add_argument("--split", default="val", help="the split to score on")
     group = sub.add_parser("group", help="train one vmapped group, score every member")
     group.add_argument("--config", required=True)
     group.add_argument("--spec", required=True)
+    group.add_argument("--split", default="val", help="the split to score on")
     a = p.parse_args(argv)
     die_with_parent()
     import logging
@@ -106,9 +108,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if a.what == "point":
             print(_summary(run_point(a.config, a.overrides, a.workdir, name=a.name,
-                                     point=json.loads(a.point))))
+                                     point=json.loads(a.point), split=a.split)))
         else:
-            run_group(a.config, json.loads(a.spec), on_result=lambda r: print(_summary(r)))
+            run_group(a.config, json.loads(a.spec), split=a.split,
+                      on_result=lambda r: print(_summary(r)))
     except LinkedRunFile:
         raise
     except WorkdirBusy as e:  # another live process trains this point: the sweep waits for it
