@@ -109,3 +109,41 @@ def test_from_trainer_matches_trainer_predict(tmp_path):
     x = R[:, :, :, :2].reshape(1, 6, 24)
     ref = trainer.predict(params, jnp.asarray(x), jnp.ones((1, 6)))["rotmats"][0, -1]
     np.testing.assert_allclose(cur, np.asarray(ref), atol=2e-5)
+
+
+@pytest.mark.parametrize("bad", ["huge", "zero", "scaled", "reflection"])
+def test_a_frame_that_is_not_a_rotation_is_missing_and_counted(bad):
+    """The same stream with the bad frame pushed and with None pushed in its place: equal
+    outputs at every step after it (and no NaN), and the bad frame counted."""
+    apply_fn, params = _model("posebert")
+    R = _rotations(12, seed=3)
+    frame = {"huge": np.full((J, 3, 3), 1e30), "zero": np.zeros((J, 3, 3)),
+             "scaled": 1.5 * R[5], "reflection": -R[5]}[bad]
+    outs = []
+    for replaced in (frame, None):
+        stream = StreamingRefiner(apply_fn, params, window=T, input_dim=6 * J, num_joints=J)
+        seq = []
+        for t in range(12):
+            seq.append(stream.push(replaced if t == 5 else R[t])[0])
+        outs.append(np.stack(seq))
+        counted = stream.rejected_frames
+        if replaced is not None:
+            assert counted == 1
+        else:
+            assert counted == 0
+    assert np.all(np.isfinite(outs[0]))
+    np.testing.assert_allclose(outs[0], outs[1], atol=1e-6)
+    # A rotation within float32 rounding is observed, as offline refine takes it.
+    stream = StreamingRefiner(apply_fn, params, window=T, input_dim=6 * J, num_joints=J)
+    stream.push(R[0] * (1 + 1e-6))
+    assert stream.rejected_frames == 0
+
+
+def test_a_non_orthonormal_sixd_input_is_missing_for_rotation_models():
+    apply_fn, params = _model("posebert")
+    stream = StreamingRefiner(apply_fn, params, window=T, input_dim=6 * J, num_joints=J)
+    x = _rotations(1)[0][:, :, :2].reshape(-1) * 3.0
+    cur, _ = stream.push_input(x)
+    assert stream.rejected_frames == 1 and np.all(np.isfinite(cur))
+    stream.reset()
+    assert stream.rejected_frames == 0

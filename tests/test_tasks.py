@@ -192,10 +192,39 @@ def test_inbetween_interpolation_exact_on_a_slerp_motion_and_schema():
     assert [r["length"] for r in res["rows"]] == [5, 15, 30]
     for r in res["rows"]:
         assert set(r) == {"length", "posebert", "interp", "zero_vel"} and r["posebert"] is None
-        assert set(r["interp"]) == {"l2q", "l2p", "npss", "mpjpe"}
+        assert set(r["interp"]) == {"l2q", "l2p", "npss", "mpjpe", "l2q_aligned", "npss_aligned"}
         assert r["interp"]["l2q"] < 1e-6 and r["interp"]["l2p"] < 1e-6
         assert r["interp"]["npss"] < 1e-6 and r["interp"]["mpjpe"] < 1e-6
         assert r["zero_vel"]["l2p"] > 0.01 and r["zero_vel"]["l2q"] > 0.01
+
+
+def test_inbetween_baseline_scores_against_a_hand_computation():
+    """Identity rotations facing +X, the root moving up and down only (nothing to canonicalise
+    but the horizontal centring): every joint's error is the root's height error, so by hand
+    L2P = sqrt(J) |dh| / std_y and MPJPE = 1000 |dh| per transition frame, with dh the held
+    frame's (zero velocity) or the linear interpolation's height minus the truth; L2Q = 0."""
+    n_frames, n_past = 150, 10
+    t = np.arange(n_frames, dtype=np.float64)
+    h = 0.3 * np.sin(t / 7.0)
+    rot = np.broadcast_to(np.eye(3), (n_frames, J, 3, 3)).copy()
+    root = np.stack([np.full(n_frames, 0.25), h, np.full(n_frames, -0.5)], 1)
+    std = np.full((J, 3), 0.5)
+    res = inbetween.inbetween([rot], [root], [], [], TINY_SKELETON, None, lengths=(5, 15),
+                              forward_axis=(1.0, 0.0, 0.0), stats=(np.zeros((J, 3)), std))
+    starts = (0, 40, 80)
+    assert res["windows"] == len(starts)
+    for row in res["rows"]:
+        n = row["length"]
+        last = n_past + n                                 # the target frame
+        f = np.arange(n_past, n_past + n)
+        dz = np.stack([h[s + n_past - 1] - h[s + f] for s in starts])
+        di = np.stack([h[s + n_past - 1] + (f - n_past + 1) / (last - n_past + 1)
+                       * (h[s + last] - h[s + n_past - 1]) - h[s + f] for s in starts])
+        for name, d in (("zero_vel", dz), ("interp", di)):
+            got = row[name]
+            assert got["l2p"] == pytest.approx(np.mean(np.sqrt(J) * np.abs(d) / 0.5), rel=1e-9)
+            assert got["mpjpe"] == pytest.approx(1000.0 * np.mean(np.abs(d)), rel=1e-9)
+            assert got["l2q"] == pytest.approx(0.0, abs=1e-12)
 
 
 def test_inbetween_posebert_rows_where_the_window_fits():
@@ -212,11 +241,28 @@ def test_inbetween_posebert_rows_where_the_window_fits():
     assert pb[0]["l2q"] < 1e-5 and pb[1]["mpjpe"] < 1e-3  # the oracle's rotations are exact
 
 
-def test_lafan_position_stats_shapes():
-    train = [constant_velocity_motion(120, seed=s) for s in (5, 6)]
-    mean, std = inbetween.lafan_position_stats([a for a, _ in train], [b for _, b in train],
-                                           TINY_SKELETON)
-    assert mean.shape == std.shape == (J, 3) and np.all(std > 0)
+def test_lafan_position_stats_hand_case():
+    """Identity rotations (the root already facing +X along forward_axis = +X, so no turn) and a
+    root moving up and down only: every window's horizontal centring puts the root joint at
+    x = z = 0 and each joint sits at the root's height plus its chain of rest offsets. The
+    statistics are then those of h(t) over the frames of the windows (starts 0, 20, 40: each
+    + 50 < 100), repeated frames counted each time; constant coordinates get std 1."""
+    n = 100
+    t = np.arange(n, dtype=np.float64)
+    h = 0.3 * np.sin(t / 7.0) + 0.001 * t
+    rot = np.broadcast_to(np.eye(3), (n, J, 3, 3)).copy()
+    root = np.stack([np.full(n, 0.25), h, np.full(n, -0.5)], 1)
+    mean, std = inbetween.lafan_position_stats([rot], [root], TINY_SKELETON,
+                                               forward_axis=(1.0, 0.0, 0.0))
+    frames = np.concatenate([h[s:s + 50] for s in (0, 20, 40)])
+    off = TINY_SKELETON.offsets
+    chain = np.array([off[0], off[0] + off[1], off[0] + off[2], off[0] + off[3]])
+    ref_mean = np.stack([chain[:, 0] - off[0, 0], chain[:, 1] + frames.mean(),
+                         chain[:, 2] - off[0, 2]], 1)
+    ref_std = np.ones((J, 3))
+    ref_std[:, 1] = frames.std()
+    np.testing.assert_allclose(mean, ref_mean, atol=1e-9)
+    np.testing.assert_allclose(std, ref_std, atol=1e-9)
 
 
 # ------------------------------------------------------------------------ MPVPE

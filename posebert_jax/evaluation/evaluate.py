@@ -384,13 +384,35 @@ def split_clips(store, split: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
 
 
 def load_sequence_model(workdir, *, best: bool = True, store=None):
-    """(SequenceModel, config, opened store) of a trained work dir (its own store by default)."""
+    """(SequenceModel, config, opened store) of a trained work dir (its own store by default).
+
+    Another store is opened and its skeleton compared with the one the run was trained on
+    before any weights are read: a different tree (names, parents, rest offsets) or one that
+    cannot be compared is a `SkeletonMismatch`; the joint count is checked for every store."""
+    from pathlib import Path
+
+    from posebert_jax.config.loading import load_config
     from posebert_jax.data.store import MotionStore
+    from posebert_jax.evaluation.trained import (SKELETON_FILE, SkeletonMismatch,
+                                                 check_same_skeleton, trained_skeleton)
     from posebert_jax.training.train import load_trained
+    config_file = Path(workdir) / "config.json"
+    if not config_file.exists():
+        raise FileNotFoundError(f"{workdir}: no config.json; is this a posebert-jax work dir?")
+    cfg = load_config(str(config_file))
+    opened = MotionStore.open(store or cfg.data.store)
+    if opened.num_joints != cfg.model.num_joints:
+        raise SkeletonMismatch(f"{opened.path}: the store has {opened.num_joints} joints, the "
+                               f"model {config_file} has {cfg.model.num_joints}")
+    if store is not None or (Path(workdir) / SKELETON_FILE).is_file():
+        trained, where = trained_skeleton(workdir, cfg)
+        if trained is None:
+            raise SkeletonMismatch(f"{opened.path}: cannot compare its skeleton with the one the "
+                                   f"model {workdir} was trained on: {where}")
+        check_same_skeleton(trained, workdir, opened.skeleton, opened.path, read_from=where)
     trainer, params, cfg = load_trained(workdir, best=best)
-    store = MotionStore.open(store or cfg.data.store)
-    up = (store.manifest or {}).get("up_axis")
-    return sequence_model(trainer, params, cfg, store.skeleton, up_axis=up), cfg, store
+    up = (opened.manifest or {}).get("up_axis")
+    return sequence_model(trainer, params, cfg, opened.skeleton, up_axis=up), cfg, opened
 
 
 def format_table(results: dict, extra=()) -> str:

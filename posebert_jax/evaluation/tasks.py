@@ -373,6 +373,7 @@ def evaluate_command(args) -> int:
 
     from posebert_jax.evaluation import reports
     from posebert_jax.evaluation.evaluate import load_sequence_model
+    from posebert_jax.evaluation.trained import chosen_checkpoint
     tasks = TASKS if "all" in args.task else tuple(args.task)
     if "mpvpe" in tasks and args.body_model is None and "all" not in args.task:
         print("posebert-jax evaluate: error: --task mpvpe needs --body-model", file=sys.stderr)
@@ -388,8 +389,13 @@ def evaluate_command(args) -> int:
         print(f"posebert-jax evaluate: error: {args.json} exists; pass --force to replace it",
               file=sys.stderr)
         return 2
+    if args.json and not Path(args.json).absolute().parent.is_dir():
+        print(f"posebert-jax evaluate: error: {args.json}: folder "
+              f"{Path(args.json).absolute().parent} does not exist", file=sys.stderr)
+        return 2
     compared = [_compare_spec(c) for c in args.compare]   # bad ones: exit 2 before any work
     model, cfg, store = load_sequence_model(args.workdir, best=not args.last, store=args.store)
+    scored = chosen_checkpoint(args.workdir, best=not args.last)
     first, *more = args.splits
     run = dict(tasks=tasks, split=first, train_split=args.train_split, body_model=args.body_model,
                observed=args.observed, horizons=tuple(args.horizons))
@@ -420,19 +426,19 @@ def evaluate_command(args) -> int:
                 r[label] = evaluate_sequences(seqs, store.skeleton, spec, model=other,
                                               roots=roots, methods=("posebert",))["posebert"]
     res["meta"] = {"workdir": str(args.workdir), "config": cfg.name, "store": str(store.path),
-                   "checkpoint": "last" if args.last else "best"}
+                   **scored}
     print(reports.markdown({k: v for k, v in res.items() if k != "_plot"},
                            f"PoseBERT evaluation of {args.workdir}"))
-    if args.json:
-        data = {k: v for k, v in res.items() if k != "_plot"}
-        data["goals"] = reports.goals(data)
-        atomic_write(args.json, json.dumps(data, indent=2, default=reports._json_default) + "\n")
-        print(f"wrote {args.json}")
+    data = {k: v for k, v in res.items() if k != "_plot"}
     if not args.no_report:
         md = reports.write_report(res, out_dir, title=f"PoseBERT evaluation: {cfg.name}",
                                   force=args.force,
                                   up_axis=(store.manifest or {}).get("up_axis", "y"))
         print(f"report: {md}")
+    if args.json:
+        data["goals"] = reports.goals(data)
+        atomic_write(args.json, json.dumps(data, indent=2, default=reports._json_default) + "\n")
+        print(f"wrote {args.json}")
     return 0
 
 

@@ -44,17 +44,31 @@ def _read_safetensors(path) -> dict:
     """
     with open(path, "rb") as f:
         raw = f.read()
+    if len(raw) < 8:
+        raise ValueError(f"{path}: {len(raw)} bytes, shorter than the 8-byte safetensors header size")
     (n,) = struct.unpack("<Q", raw[:8])
+    if n > len(raw) - 8:
+        raise ValueError(f"{path}: safetensors header size {n} runs past the end of the file")
     header = json.loads(raw[8:8 + n])
+    if not isinstance(header, dict):
+        raise ValueError(f"{path}: safetensors header is a JSON {type(header).__name__}, "
+                         "expected an object {name: {dtype, shape, data_offsets}}")
     data = memoryview(raw)[8 + n:]
     out = {}
     meta = header.pop("__metadata__", {}) or {}
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: safetensors __metadata__ is not an object")
     for name, info in header.items():
-        if info["dtype"] not in _ST_DTYPES:
-            raise ValueError(f"{path}: array {name!r} has unsupported dtype {info['dtype']}")
-        b, e = info["data_offsets"]
-        dt = np.dtype(_ST_DTYPES[info["dtype"]]).newbyteorder("<")
-        out[name] = np.frombuffer(data[b:e], dtype=dt).reshape(info["shape"]).astype(dt.newbyteorder("="))
+        try:
+            dtype, shape, (b, e) = info["dtype"], info["shape"], info["data_offsets"]
+            if dtype not in _ST_DTYPES:
+                raise ValueError(f"unsupported dtype {dtype}")
+            dt = np.dtype(_ST_DTYPES[dtype]).newbyteorder("<")
+            arr = np.frombuffer(data[int(b):int(e)], dtype=dt).reshape([int(d) for d in shape])
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"{path}: safetensors entry {name!r} is not a valid array "
+                             f"description ({type(err).__name__}: {err})") from None
+        out[name] = arr.astype(dt.newbyteorder("="))
     if "config_json" in meta:
         out["config_json"] = meta["config_json"]
     return out

@@ -102,10 +102,15 @@ def to_official_state(arrays: dict, cfg) -> dict[str, np.ndarray]:
     return {k: np.ascontiguousarray(v, np.float32) for k, v in sd.items()}
 
 
-def _shape(sd, key, where):
+def _shape(sd, key, where, ndim: int):
+    """The shape of sd[key], which must have `ndim` dimensions (the sizes are read from it)."""
     if key not in sd:
         raise ExportError(f"{where}: state dict has no {key!r}")
-    return tuple(np.shape(sd[key]))
+    shape = tuple(np.shape(sd[key]))
+    if len(shape) != ndim:
+        raise ExportError(f"{where}: key {key!r} has shape {shape}, the official layout needs "
+                          f"{ndim} dimensions")
+    return shape
 
 
 def from_official_state(sd: dict, *, heads: int = 8, dropout: float = 0.1,
@@ -117,31 +122,34 @@ def from_official_state(sd: dict, *, heads: int = 8, dropout: float = 0.1,
     copy is equal. Any missing, extra or mis-shaped key is an ExportError naming it.
     """
     from posebert_jax.config.sections import PoseBERTConfig
-    D, in_dim = _shape(sd, "emb.weight", where)
+    D, in_dim = _shape(sd, "emb.weight", where, 2)
     layers = sorted({int(m.group(1)) for k in sd for m in [re.match(r"decoder\.layers\.(\d+)\.", k)]
                      if m})
     if not layers or layers != list(range(len(layers))):
         raise ExportError(f"{where}: decoder.layers.<i> indices {layers} are not 0..L-1")
     depth = len(layers)
-    inner = _shape(sd, "decoder.layers.0.0.fn.to_qkv.weight", where)[0] // 3
+    inner = _shape(sd, "decoder.layers.0.0.fn.to_qkv.weight", where, 2)[0] // 3
     if inner % heads:
         raise ExportError(f"{where}: to_qkv has 3 x {inner} rows, not divisible into {heads} heads "
                           f"(pass the official model's head count)")
-    mlp = _shape(sd, "decoder.layers.0.1.fn.net.0.weight", where)[0]
-    out = _shape(sd, "decoder.layers.0.2.fn.net.3.weight", where)[0]
+    mlp = _shape(sd, "decoder.layers.0.1.fn.net.0.weight", where, 2)[0]
+    out = _shape(sd, "decoder.layers.0.2.fn.net.3.weight", where, 2)[0]
     if out % 6:
         raise ExportError(f"{where}: regressor output size {out} is not J * 6")
     regs = [{k: np.asarray(sd[k]) for k in _regressor_names(i, 0) if k in sd} for i in range(depth)]
     shared = all(len(r) == len(regs[0]) and all(np.array_equal(r[k2], regs[0][k1])
                                                  for k1, k2 in zip(regs[0], r)) for r in regs)
-    pe_rows = _shape(sd, "pos.pe", where)[1]
+    pe_rows = _shape(sd, "pos.pe", where, 3)[1]
     init_pose = np.asarray(sd.get("init_pose", np.zeros((1, 1, out), np.float32)), np.float32)
-    cfg = PoseBERTConfig(input_dim=in_dim, num_joints=out // 6, dim=D, depth=depth,
-                         num_heads=heads, head_dim=inner // heads, mlp_dim=mlp, dropout=dropout,
-                         max_len=pe_rows, share_regressor=shared,
-                         mean_pose=tuple(init_pose.reshape(-1).tolist()))
+    try:
+        cfg = PoseBERTConfig(input_dim=in_dim, num_joints=out // 6, dim=D, depth=depth,
+                             num_heads=heads, head_dim=inner // heads, mlp_dim=mlp,
+                             dropout=dropout, max_len=pe_rows, share_regressor=shared,
+                             mean_pose=tuple(init_pose.reshape(-1).tolist()))
+    except (TypeError, ValueError) as e:
+        raise ExportError(f"{where}: the state dict's shapes give no valid model ({e})") from None
     if pe_rows != OFFICIAL_PE_ROWS:
-        raise ExportError(f"{where}: 'pos.pe' has shape {_shape(sd, 'pos.pe', where)}, the "
+        raise ExportError(f"{where}: 'pos.pe' has shape {_shape(sd, 'pos.pe', where, 3)}, the "
                           f"official layout needs (1, {OFFICIAL_PE_ROWS}, {D})")
     expected = _expected_official_shapes(cfg)
     missing = [k for k in expected if k not in sd]

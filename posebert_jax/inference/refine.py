@@ -5,12 +5,14 @@
 Inputs (the model's skeleton order):
   .npz with `rotmats` (F, J, 3, 3) local rotations, or `poses` (F, 3J) axis-angle, optional
   `trans` (F, 3) (passed through; missing frames interpolated), optional `mask` (F,) (1 observed,
-  0 missing); a frame holding NaN/inf is missing too. Other keys are copied unchanged.
+  0 missing); a frame holding NaN/inf is missing too. Other keys (any name) are copied unchanged.
   Keypoint-trained models read `joints3d` (F, K, 3) (and `joints2d` (F, K, 2), normalised to
   [-1, 1], for "keypoints3d+2d"; projected from joints3d when absent) and write `rotmats` (the
   regressed local rotations), `joints3d` (their forward kinematics, the input's bone scale, at the
   input's root position) and, for camera models, `transl` (camera-frame root position).
-  .bvh (BVH-trained models): the same hierarchy out, rotation channels refined.
+  .bvh (BVH-trained models): the same hierarchy out, rotation channels refined; its names and
+  parents must equal the skeleton saved with the model (a model whose skeleton is unknown, e.g.
+  a work dir whose store moved and that saved none, refuses BVH input).
 Output: the same keys, every frame filled, plus `mask` as given (all ones when none was given).
 
 The pipeline (`refine_rotmats`), each step measured in benchmarks/refine_robustness.py:
@@ -42,6 +44,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from posebert_jax.evaluation import baselines
+from posebert_jax.evaluation.trained import skeleton_differences
+from posebert_jax.inference.validity import ROTATION_TOL, orthonormality_error, rotation_frames_valid
 from posebert_jax.common.files import atomic_write
 from posebert_jax.maths.np_rotations import rotmat_to_sixd, sixd_to_rotmat, slerp_rotmat
 
@@ -95,14 +99,11 @@ def load_refine_model(spec: str | os.PathLike) -> RefineModel:
     import functools
     path = Path(spec)
     if path.is_dir():
-        from posebert_jax.data.store import MotionStore
+        from posebert_jax.evaluation.trained import trained_skeleton
         from posebert_jax.training.train import load_trained
         trainer, params, cfg = load_trained(path)
-        skeleton = None
-        try:
-            skeleton = MotionStore.open(cfg.data.store).skeleton
-        except Exception:  # store moved: rotations still work, keypoints/BVH need it
-            pass
+        # A moved store leaves rotation .npz files usable; keypoints and BVH refuse on None.
+        skeleton, _ = trained_skeleton(path, cfg)
         return RefineModel(functools.partial(trainer.predict, params), cfg.data.window,
                            cfg.data.representation, cfg.model.num_joints, cfg.model.input_dim,
                            skeleton, str(path), cfg.data)
@@ -132,7 +133,8 @@ def _weights_model(path: Path) -> RefineModel:
 
     rep = config["input"].get("representation") or "rotations"
     camera = config["input"].get("camera") or {}
-    data_cfg = DataConfig(representation=rep, window=int(config.get("window") or 16),
+    window = int(config.get("window") or min(16, model.cfg.max_len))
+    data_cfg = DataConfig(representation=rep, window=window,
                           **({"focal": float(camera["focal"]),
                               "image_size": tuple(camera["image_size"])} if camera else {}))
     skeleton = Skeleton.from_dict(config["skeleton"]) if config.get("skeleton") else None
@@ -240,7 +242,7 @@ def _noise_fallback(out, rot, visible, noise, o: RefineOptions) -> np.ndarray:
         given = np.where(v[..., None, None], rot, out)
         low = _lerp6(out, baselines.savgol_baseline(rot, visible), o.low_noise_sg_weight)
         low = np.where(v[..., None, None], low, out)
-        res = _lerp6(given, low, a_keep) if a_keep < 1.0 else low
+        res = given if a_keep == 0.0 else _lerp6(given, low, a_keep) if a_keep < 1.0 else low
     if a_smooth > 0.0:
         high = baselines.savgol_baseline(out).astype(np.float32)
         res = _lerp6(res, high, a_smooth) if a_smooth < 1.0 else high
@@ -295,6 +297,14 @@ def refine_rotmats(model: RefineModel, rotmats: np.ndarray, visible: np.ndarray,
 
 
 # ------------------------------------------------------------------------------ file reading
+def _real(path, key: str, a) -> np.ndarray:
+    """`a` as an array of real numbers; complex, string or object arrays are refused."""
+    a = np.asarray(a)
+    if a.dtype.kind not in "biuf":
+        raise RefineError(path, f"{key} must hold real numbers, got dtype {a.dtype}")
+    return a
+
+
 def _frame_visibility(path, arrays: list[np.ndarray], mask, F: int) -> np.ndarray:
     finite = np.ones(F, bool)
     for a in arrays:
@@ -303,6 +313,9 @@ def _frame_visibility(path, arrays: list[np.ndarray], mask, F: int) -> np.ndarra
         m = np.asarray(mask)
         if m.shape != (F,):
             raise RefineError(path, f"mask must be (F,) = ({F},), got {m.shape}")
+        if m.dtype.kind not in "biuf":
+            raise RefineError(path, f"mask must be numbers (1 observed, 0 missing), got dtype "
+                                    f"{m.dtype}")
         if m.dtype != bool and not np.all(np.isin(m[np.isfinite(m)], (0, 1))):
             raise RefineError(path, "mask must hold only 0 and 1 (1 = observed)")
         finite &= np.nan_to_num(m.astype(np.float64), nan=0.0) > 0.5
@@ -313,9 +326,11 @@ def _frame_visibility(path, arrays: list[np.ndarray], mask, F: int) -> np.ndarra
 
 def _check_rotations(path, R: np.ndarray, visible: np.ndarray, key: str) -> None:
     Rv = R[visible].astype(np.float64)
-    err = np.abs(np.swapaxes(Rv, -1, -2) @ Rv - np.eye(3)).max() if len(Rv) else 0.0
+    if len(Rv) and rotation_frames_valid(Rv).all():
+        return
+    err = orthonormality_error(Rv).max() if len(Rv) else 0.0
     det = np.linalg.det(Rv) if len(Rv) else np.ones(1)
-    if err > 1e-2 or np.any(det < 0):
+    if not err <= ROTATION_TOL or np.any(det <= 0):
         raise RefineError(path, f"{key} are not rotation matrices (max |R^T R - I| = {err:.3g}, "
                                 f"min det = {det.min():.3g})")
 
@@ -347,12 +362,12 @@ def _need_skeleton(model: RefineModel, path, what: str):
 def _refine_npz_rotations(model, path, arrays, options):
     J = model.num_joints
     if "rotmats" in arrays:
-        key, R = "rotmats", np.asarray(arrays["rotmats"])
+        key, R = "rotmats", _real(path, "rotmats", arrays["rotmats"])
         if R.ndim != 4 or R.shape[1:] != (J, 3, 3):
             raise RefineError(path, f"rotmats must be (F, {J}, 3, 3) for this model "
                                     f"({J} joints), got {R.shape}")
     elif "poses" in arrays:
-        key, P = "poses", np.asarray(arrays["poses"])
+        key, P = "poses", _real(path, "poses", arrays["poses"])
         if P.ndim != 2 or P.shape[1] != 3 * J:
             raise RefineError(path, f"poses must be (F, {3 * J}) axis-angle for this model "
                                     f"({J} joints), got {P.shape}")
@@ -365,7 +380,7 @@ def _refine_npz_rotations(model, path, arrays, options):
     F = len(R)
     if F == 0:
         raise RefineError(path, f"{key} has 0 frames")
-    extra = [np.asarray(arrays["trans"])] if "trans" in arrays else []
+    extra = [_real(path, "trans", arrays["trans"])] if "trans" in arrays else []
     if extra and extra[0].shape != (F, 3):
         raise RefineError(path, f"trans must be (F, 3) = ({F}, 3), got {extra[0].shape}")
     visible = _frame_visibility(path, [R] + extra, arrays.get("mask"), F)
@@ -392,7 +407,7 @@ def _refine_npz_keypoints(model, path, arrays, options):
     if "joints3d" not in arrays:
         raise RefineError(path, f"a {model.representation} model reads 'joints3d' (F, {K}, 3); "
                                 f"found keys {sorted(arrays)}")
-    P = np.asarray(arrays["joints3d"], np.float64)
+    P = _real(path, "joints3d", arrays["joints3d"]).astype(np.float64)
     if P.ndim != 3 or P.shape[1:] != (K, 3):
         raise RefineError(path, f"joints3d must be (F, {K}, 3) for this model, got {P.shape}")
     F = len(P)
@@ -401,7 +416,7 @@ def _refine_npz_keypoints(model, path, arrays, options):
     with_2d = model.representation == "keypoints3d+2d"
     checked = [P]
     if with_2d and "joints2d" in arrays:
-        P2 = np.asarray(arrays["joints2d"], np.float64)
+        P2 = _real(path, "joints2d", arrays["joints2d"]).astype(np.float64)
         if P2.shape != (F, K, 2):
             raise RefineError(path, f"joints2d must be (F, {K}, 2), got {P2.shape}")
         checked.append(P2)
@@ -454,12 +469,13 @@ def _refine_bvh(model, path, options) -> dict:
         skel, motion = load_bvh(path)
     except MocapFormatError as e:
         raise RefineError(path, f"not a readable BVH file ({e.problem})") from None
-    ms = model.skeleton
     if skel.num_joints != model.num_joints:
         raise RefineError(path, f"{skel.num_joints} joints, the model expects {model.num_joints}")
-    if ms is not None and tuple(ms.names) != tuple(skel.names):
-        raise RefineError(path, "joint names/order differ from the model's skeleton "
-                                f"(file {list(skel.names)[:4]}..., model {list(ms.names)[:4]}...)")
+    ms = _need_skeleton(model, path, "a .bvh input (its hierarchy is compared with the model's)")
+    diff = skeleton_differences(ms, skel, offsets=False)   # bone lengths may differ: the actor
+    if diff:
+        raise RefineError(path, f"hierarchy differs from the skeleton of {model.source}: "
+                                + "; ".join(diff))
     R, tr = motion.rotmats, motion.root_translation
     visible = _frame_visibility(path, [R, tr], None, len(R))
     refined, info = refine_rotmats(model, R, visible, options)
@@ -468,9 +484,15 @@ def _refine_bvh(model, path, options) -> dict:
 
 # ------------------------------------------------------------------------------ the command
 def _write_npz(out: Path, arrays: dict) -> None:
+    """An uncompressed .npz as np.load reads it, written member by member so that every key
+    round-trips (np.savez takes keys such as `file` or `allow_pickle` as its own arguments)."""
+    import zipfile
+
     def write(tmp):
-        with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a name
-            np.savez(f, **arrays)
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for key, value in arrays.items():
+                with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
     atomic_write(out, write)
 
 

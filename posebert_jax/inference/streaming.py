@@ -11,6 +11,10 @@ frames it returns: see `selects_frames`). `current` is the model's output
 for the newest frame, `future` its output h frames later -- exactly the offline model on that
 window (``predict(window (1, T, D), mask)[0, T-1-h]`` and ``[0, T-1]``). Until T - h frames have
 arrived the older slots are masked, as offline padding is. Compiled once, at the first push.
+
+A frame that is not a rotation (offline refine's test, `validity.rotation_frames_valid`: scaled,
+zero, sheared or overflowing matrices) is taken as missing, like None or NaN, and counted in
+`rejected_frames`; so is a rotation model's 6D input whose two columns are not orthonormal.
 """
 from __future__ import annotations
 
@@ -19,6 +23,8 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from posebert_jax.inference.validity import ROTATION_TOL, orthonormality_error, rotation_frames_valid
 
 __all__ = ["StreamingRefiner"]
 
@@ -81,6 +87,7 @@ class StreamingRefiner:
         n_obs = self.window - self.horizon
         self._state = (jnp.zeros((n_obs, self.input_dim), jnp.float32),
                        jnp.zeros((n_obs,), bool), jnp.zeros((), jnp.int32))
+        self.rejected_frames = 0   # finite frames taken as missing: not rotations
 
     def push_input(self, x) -> tuple[np.ndarray, np.ndarray | None]:
         """One frame's model input (D,) (None or any NaN = missing) -> (current, future)
@@ -93,12 +100,21 @@ class StreamingRefiner:
                 raise ValueError(f"StreamingRefiner: a frame's input must be ({self.input_dim},), "
                                  f"got {x.shape}")
             observed = bool(np.all(np.isfinite(x)))
+            if observed and self.rotation_input and not self._sixd_valid(x):
+                observed = False
+                self.rejected_frames += 1
             if not observed:
                 x = np.zeros_like(x)
         self._state, cur, fut = self._step(self.params, self._state, jnp.asarray(x),
                                            jnp.asarray(observed))
         cur, fut = jax.device_get((cur, fut))
         return cur, (fut if self.horizon else None)
+
+    def _sixd_valid(self, x: np.ndarray) -> bool:
+        """A rotation model's (J*6,) input: each joint's two columns (R[:, :2], row-major)
+        orthonormal within the offline tolerance."""
+        cols = x.reshape(self.num_joints, 3, 2)
+        return bool(np.all(orthonormality_error(cols) <= ROTATION_TOL))
 
     def push(self, rotmats) -> tuple[np.ndarray, np.ndarray | None]:
         """One frame's local rotations (J, 3, 3) (None or NaN = missing), rotation models."""
@@ -107,8 +123,11 @@ class StreamingRefiner:
                              "representation: encode the frame and call push_input")
         if rotmats is None:
             return self.push_input(None)
-        R = np.asarray(rotmats, np.float32)
+        R = np.asarray(rotmats, np.float64)   # checked before float32 could overflow to inf
         if R.shape != (self.num_joints, 3, 3):
             raise ValueError(f"StreamingRefiner: a frame must be ({self.num_joints}, 3, 3), "
                              f"got {R.shape}")
-        return self.push_input(R[:, :, :2].reshape(-1))
+        if np.all(np.isfinite(R)) and not rotation_frames_valid(R[None])[0]:
+            self.rejected_frames += 1
+            return self.push_input(None)
+        return self.push_input(R[:, :, :2].reshape(-1).astype(np.float32))

@@ -162,11 +162,45 @@ def check_export(arrays: dict, config: dict, *, where: str = "weights"):
         if not np.array_equal(np.asarray(arrays[name], np.float32), value):
             raise ExportError(f"{where}: array {name!r} does not match the config's "
                               f"model.{name} (config and weights disagree)")
-    sk = config.get("skeleton")
-    if sk is not None and len(sk.get("parents", ())) != cfg.num_joints:
-        raise ExportError(f"{where}: skeleton has {len(sk.get('parents', ()))} joints, the model "
-                          f"{cfg.num_joints}")
+    _check_described_fields(config, cfg, where)
     return cfg
+
+
+def _check_described_fields(config: dict, cfg, where: str) -> None:
+    """The config_json fields a loader reads besides the model: input, window, skeleton."""
+    from posebert_jax.maths.skeleton import Skeleton
+    inp = config.get("input")
+    if not isinstance(inp, dict):
+        raise ExportError(f"{where}: config_json field 'input' is {type(inp).__name__}, expected "
+                          "an object with the representation")
+    rep = inp.get("representation")
+    if rep is not None and rep not in _LAYOUTS:
+        raise ExportError(f"{where}: config_json field 'input.representation' is {rep!r}, "
+                          f"expected one of {sorted(_LAYOUTS)}")
+    camera = inp.get("camera")
+    if camera is not None and not (isinstance(camera, dict) and "focal" in camera
+                                   and "image_size" in camera):
+        raise ExportError(f"{where}: config_json field 'input.camera' must be null or "
+                          "{focal, image_size}")
+    window = config.get("window")
+    if window is not None and (not isinstance(window, int) or isinstance(window, bool)
+                               or not 1 <= window <= cfg.max_len):
+        raise ExportError(f"{where}: config_json field 'window' is {window!r}; the model takes "
+                          f"windows of 1 to model.max_len = {cfg.max_len} frames")
+    sk = config.get("skeleton")
+    if sk is None:
+        return
+    if not isinstance(sk, dict):
+        raise ExportError(f"{where}: config_json field 'skeleton' is {type(sk).__name__}, "
+                          "expected null or {names, parents, offsets, units}")
+    try:
+        skeleton = Skeleton.from_dict(sk)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ExportError(f"{where}: config_json field 'skeleton' is not a valid skeleton "
+                          f"({type(e).__name__}: {e})") from None
+    if skeleton.num_joints != cfg.num_joints:
+        raise ExportError(f"{where}: config_json field 'skeleton' has {skeleton.num_joints} "
+                          f"joints, the model {cfg.num_joints}")
 
 
 def model_from_export(arrays: dict, config: dict, *, where: str = "weights"):
