@@ -101,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     group.add_argument("--split", default="val", help="the split to score on")
     a = p.parse_args(argv)
     die_with_parent()
+    from posebert_jax.training.compile_cache import enable_compile_cache
+    enable_compile_cache()  # a worker started by hand too (the runner passes it in the environment)
     import logging
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)
