@@ -27,7 +27,7 @@ from posebert_jax.maths import np_rotations as npr
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--workdir", required=True, help="a trained run folder (window >= 41 frames)")
-    p.add_argument("--split", default="test", help="split to score (default: %(default)s)")
+    p.add_argument("--split", default="val", help="split to score (default: %(default)s; the test split only for a final report)")
     p.add_argument("--last", action="store_true", help="last checkpoint instead of best/")
     p.add_argument("--lengths", type=int, nargs="+", default=list(inbetween.INBETWEEN_LENGTHS))
     a = p.parse_args(argv)

@@ -34,10 +34,12 @@ def main():
     ap.add_argument("--noise", type=float, default=0.05)
     ap.add_argument("--start", type=int, default=500, help="first frame of the gap")
     ap.add_argument("--out", default="/tmp/refine_real_clip")
+    ap.add_argument("--split", default="val",
+                    help="the split whose first clip is used (default: %(default)s; the test split only for a final report)")
     args = ap.parse_args()
     model = load_refine_model(args.model)
     store = MotionStore.open(args.store or model.data_cfg.store)
-    i = store.split_sequences("test")[0]
+    i = store.split_sequences(args.split)[0]
     clean = np.asarray(store.sequence_rotmats(i), np.float32)
     trans = np.asarray(store.sequence_root_translation(i), np.float32)
     F = len(clean)

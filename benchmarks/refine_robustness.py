@@ -93,7 +93,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", required=True, help="a work dir or an exported weights file")
     ap.add_argument("--store", default=None, help="the clips' store (default: the run's)")
-    ap.add_argument("--split", default="test")
+    ap.add_argument("--split", default="val",
+                    help="split to score (default: %(default)s: refine's thresholds are chosen here; --split test for the final report)")
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--only", default=None, help="substring of the error models to run")
     ap.add_argument("--json", default=None)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 
@@ -125,6 +126,11 @@ def cmd_bench(args) -> int:
 
 def cmd_refine(args) -> int:
     from posebert_jax.inference.refine import run_cli
+    return run_cli(args)
+
+
+def cmd_view(args) -> int:
+    from posebert_jax.inference.view import run_cli
     return run_cli(args)
 
 
@@ -297,6 +303,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_refine_arguments(p)
     p.set_defaults(func=cmd_refine)
 
+    p = sub.add_parser("view", help="draw a motion file (.npz / .bvh), optionally beside another, "
+                                    "as a GIF / MP4",
+                       description="An animation of the skeleton a person can watch: any .npz / "
+                                   ".bvh the project reads or writes (refine's outputs too).")
+    from posebert_jax.inference.view import add_view_arguments
+    add_view_arguments(p)
+    p.set_defaults(func=cmd_view)
+
     p = sub.add_parser("export", help="export a trained model: .npz / .safetensors weights, ONNX, "
                                       "or the official PyTorch layout",
                        description="Write a trained run's weights as float32 arrays with stable "
@@ -334,8 +348,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_sweep_arguments(p)
     p.set_defaults(func=cmd_sweep)
 
-    p = sub.add_parser("bench", help="time our train step against a PyTorch twin (same model), "
-                                     "side by side; --json writes the records",
+    p = sub.add_parser("bench", help="time our train step (and with --loop the whole loop, data "
+                                     "included) against a PyTorch twin (same model), side by "
+                                     "side; --json writes the records",
                        description="Needs the optional extra: pip install 'posebert-jax[bench]'.")
     from posebert_jax.bench.suite import add_arguments as add_bench_arguments
     add_bench_arguments(p)
@@ -357,6 +372,17 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    # Both before JAX runs anything: the allocator setting binds per thread arena at first use,
+    # and the cache dir is read at the first compile. prepare / import-official compile nothing.
+    if args.command in ("train", "demo", "sweep", "bench"):
+        from posebert_jax.common.heap import keep_freed_heap
+        if args.command == "sweep":  # its worker processes opt in when they import the library
+            os.environ.setdefault("POSEBERT_JAX_KEEP_HEAP", "1")
+        keep_freed_heap()
+    if args.command in ("train", "evaluate", "refine", "demo", "sweep", "export", "data", "info",
+                        "bench"):
+        from posebert_jax.training.compile_cache import enable_compile_cache
+        enable_compile_cache()  # exported to the environment: sweep workers share it
     from posebert_jax.models.body_model import BodyModelFormatError
     from posebert_jax.training.checkpoint import CheckpointError
     from posebert_jax.config.errors import ConfigError

@@ -7,7 +7,11 @@
 4. Evaluate on frames neither model trained on: denoising (0.05 rad axis-angle noise) and filling
    (30% of frames dropped in blocks) on the held-out test split of test2.bvh, and cross-clip
    denoising on all of test2.bvh with the cross-clip model.
-5. Write report.json, report.md, loss_curves.png and example.png into the output folder.
+5. Write report.json, report.md, loss_curves.png, example.png and animation.gif (4 s of the
+   test split under both tasks: ground truth, input, Savitzky-Golay, PoseBERT) into the output
+   folder, and the fill task's input and PoseBERT output as example_input.npz /
+   example_posebert.npz (`posebert-jax view example_posebert.npz --beside example_input.npz
+   --out clip.gif` draws them).
 """
 from __future__ import annotations
 
@@ -98,6 +102,27 @@ def plot_example(clean, skeleton, predict_fn, window, path: Path, *, frames=120)
     plt.close(fig)
 
 
+def write_demo_animation(out: Path, clean, skeleton, *, model=None, predict_fn=None,
+                         window: int = 16, seconds: float = 4.0, fps: float = 30.0) -> dict:
+    """animation.gif (both tasks, four methods side by side) and the fill task's input and
+    PoseBERT joint positions as example_input.npz / example_posebert.npz (what `view` draws)."""
+    from posebert_jax.common.files import atomic_write
+    from posebert_jax.evaluation.animation import render_task_clips, task_clips
+    clips = task_clips(clean, None, skeleton, model, predict_fn=predict_fn, window=window,
+                       seconds=seconds, fps=fps)
+    info = render_task_clips(clips, out / "animation.gif")
+    parents = np.asarray(skeleton.parents, np.int64)
+    for method in ("input", "posebert"):
+        if method in clips["rows"]["fill"]:
+            P = clips["rows"]["fill"][method].astype(np.float32)
+
+            def write(tmp, P=P):
+                with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a name
+                    np.savez(f, joints3d=P, parents=parents, fps=np.float32(fps))
+            atomic_write(out / f"example_{method}.npz", write)
+    return info
+
+
 def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None,
              minutes: float | None = DEMO_MINUTES, overrides=(), progress: bool = True) -> Path:
     """Runs the whole demo and returns the path of report.md.
@@ -149,7 +174,8 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
     }
     from posebert_jax.evaluation.evaluate import sequence_model
     from posebert_jax.evaluation.tasks import quick_tasks
-    quick = quick_tasks(sequence_model(main["trainer"], main["params"], main["config"], sk), store)
+    main_model = sequence_model(main["trainer"], main["params"], main["config"], sk)
+    quick = quick_tasks(main_model, store)
     report.update({k: v for k, v in quick.items() if k.startswith(("drop_curve", "future", "inbetween"))})
     report["seconds"] = round(time.perf_counter() - t0, 1)
     save_config(main["config"], out / "config_main.json")
@@ -157,9 +183,12 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     plot_loss_curves({"main": main["history"], "cross-clip": cross["history"]}, out / "loss_curves.png")
     plot_example(test[0], sk, _predictor(main), window, out / "example.png")
+    # after every number: its own task draws, so the report's numbers do not depend on it
+    write_demo_animation(out, test[0], sk, model=main_model)
     md = (f"# PoseBERT demo on LAFAN1\n\n{format_table(report)}\n\nMPJPE in mm. {report['protocol']}.\n\n"
           f"Training: {json.dumps(report['training'])}\n\n![loss](loss_curves.png)\n\n"
-          f"![example](example.png)\n")
+          f"![example](example.png)\n\n![animation: denoise and fill rows; ground truth, input, "
+          f"Savitzky-Golay, PoseBERT](animation.gif)\n")
     from posebert_jax.evaluation.reports import drop_table, future_table, inbetween_table
     md += (f"\n## Main model: frame-drop curve (0.05 rad noise)\n\n{drop_table(report['drop_curve'])}\n"
            f"\n## Main model: future prediction from {report['future_info']['observed']} noisy "

@@ -27,15 +27,7 @@ LEGITIMATE = {
 }
 # Reads in files other helpers own, to change there (a `--split` argument defaulting to "val"):
 # listed so this test catches every new one; an entry no longer found fails (remove it).
-PENDING = {
-    ("benchmarks/inbetween_decomposition.py",
-     'p.add_argument("--split", default="test", help="split to score (default: %(default)s)")'):
-        "scores a model's in-betweening error: default the split to val",
-    ("benchmarks/refine_real_clip.py", 'i = store.split_sequences("test")[0]'):
-        "scores refine on a clip: take --split, default val",
-    ("benchmarks/refine_robustness.py", 'ap.add_argument("--split", default="test")'):
-        "the table refine's thresholds are read from: default val (--split test for the README)",
-}
+PENDING: dict = {}
 
 
 def _docstring_nodes(tree):

@@ -59,6 +59,13 @@ def lafan_skeleton():
     return Skeleton(LAFAN_NAMES, LAFAN_PARENTS, off, "m")
 
 
+def bench_skeleton(preset: str, J: int):
+    """The skeleton a benchmark of `preset` runs its FK loss on: the LAFAN1 tree for "lafan" (a
+    tree's depth, not its joint count, sets how many matmuls a level-by-level FK needs), else a
+    J-joint chain."""
+    return lafan_skeleton() if preset == "lafan" and J == 22 else chain_skeleton(J)
+
+
 def random_batch(model_cfg, B: int, T: int, seed: int = 0) -> dict:
     """NumPy batch of the train step's keys: rotation inputs of random poses, 1/8 masked."""
     from posebert_jax.maths.np_rotations import rotvec_to_rotmat

@@ -72,26 +72,33 @@ def jax_matmul_peak(n=(1024, 2048), dtype: str = "float32", reps: int = 5) -> fl
     return best
 
 
-def torch_matmul_peak(n=(1024, 2048), dtype: str = "float32", reps: int = 5) -> float:
-    """GFLOP/s of torch's n x n x n matmul, the best over the sizes n."""
+def torch_matmul_peak(n=(1024, 2048), dtype: str = "float32", reps: int = 5,
+                      device: str = "cpu") -> float:
+    """GFLOP/s of torch's n x n x n matmul on `device`, the best over the sizes n."""
     import torch
     dt = getattr(torch, dtype)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     best = 0.0
     for size in np.atleast_1d(n):
-        a, b = torch.ones(int(size), int(size), dtype=dt), torch.ones(int(size), int(size), dtype=dt)
-        best = max(best, 2 * int(size) ** 3 / median_time(lambda: a @ b, reps) / 1e9)
+        a = torch.ones(int(size), int(size), dtype=dt, device=device)
+        b = torch.ones(int(size), int(size), dtype=dt, device=device)
+
+        def mm(a=a, b=b):
+            a @ b
+            sync()
+        best = max(best, 2 * int(size) ** 3 / median_time(mm, reps) / 1e9)
     return best
 
 
-def measure_peaks(n, *, bf16: bool, with_torch: bool) -> dict:
+def measure_peaks(n, *, bf16: bool, with_torch: bool, torch_device: str = "cpu") -> dict:
     """{jax_fp32, torch_fp32[, jax_bf16, torch_bf16]} matmul GFLOP/s, measured now."""
     peaks = {"jax_fp32": jax_matmul_peak(n)}
     if with_torch:
-        peaks["torch_fp32"] = torch_matmul_peak(n)
+        peaks["torch_fp32"] = torch_matmul_peak(n, device=torch_device)
     if bf16:
         peaks["jax_bf16"] = jax_matmul_peak(n, "bfloat16")
         if with_torch:
-            peaks["torch_bf16"] = torch_matmul_peak(n, "bfloat16")
+            peaks["torch_bf16"] = torch_matmul_peak(n, "bfloat16", device=torch_device)
     return {k: round(v, 1) for k, v in peaks.items()}
 
 

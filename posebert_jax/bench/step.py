@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from posebert_jax.bench.flops import train_step_flops, xla_flops
-from posebert_jax.bench.inputs import chain_skeleton, parse_size, random_batch, with_window
+from posebert_jax.bench.inputs import bench_skeleton, parse_size, random_batch, with_window
 
 
 def bench_config(preset: str, T: int, precision: str, overrides=()):
@@ -41,18 +41,20 @@ def _jax_stepper(trainer, batch):
 
 def bench_case(preset: str, size: str, precision: str, *, steps: int, warmup: int,
                peaks: dict, with_torch: bool = True, threads: int | None = None,
-               with_nnx: bool = False, overrides=()) -> dict:
+               with_nnx: bool = False, overrides=(), torch_compile: bool = False,
+               torch_device: str = "cpu") -> dict:
     """One record of `posebert-jax bench`: the train step of `preset` at `size` ("B32xT16") and
     `precision`, ours [, the torch twin's, ours on nnx layers]: compile time, analytic and XLA
     FLOPs, then per side the median and IQR of wall ms/step, median CPU ms/step, sequences/s,
-    GFLOP/s and its fraction of the matching peak in `peaks` (None where `peaks` lacks it)."""
+    GFLOP/s and its fraction of the higher of the two libraries' peaks of that precision in
+    `peaks` (None where `peaks` has none). torch_device: where the twin runs ("cuda" on a GPU)."""
     import jax.numpy as jnp
 
     from posebert_jax.training.train import Trainer
     B, T = parse_size(size)
     cfg = bench_config(preset, T, precision, overrides)
     m = cfg.model
-    sk = chain_skeleton(m.num_joints)
+    sk = bench_skeleton(preset, m.num_joints)
     rec = {"preset": preset, "size": size, "precision": precision, "batch": B, "window": T,
            "peaks_gflops": dict(peaks)}
     trainer = Trainer(cfg, m, sk)
@@ -79,9 +81,16 @@ def bench_case(preset: str, size: str, precision: str, *, steps: int, warmup: in
 
         from posebert_jax.bench.torch_twin import TorchTrainStep
         tstep = TorchTrainStep(cfg, m, sk, precision=precision, params=trainer.init_params,
-                               threads=threads)
-        tbatch = {k: torch.from_numpy(v) for k, v in batch_np.items()}
+                               threads=threads, device=torch_device)
+        tbatch = {k: torch.from_numpy(v).to(torch_device) for k, v in batch_np.items()}
         runners["torch"] = lambda i: float(tstep.step(tbatch))
+        if torch_compile:
+            compiled_step, why = compiled_twin(cfg, m, sk, precision, trainer.init_params, threads,
+                                               tbatch, device=torch_device)
+            if compiled_step is None:
+                rec["torch_compiled_skipped"] = why
+            else:
+                runners["torch_compiled"] = lambda i: float(compiled_step.step(tbatch))
     for i in range(warmup):
         for run_ in runners.values():
             run_(i)
@@ -94,7 +103,11 @@ def bench_case(preset: str, size: str, precision: str, *, steps: int, warmup: in
             runners[name](warmup + i)
             times[name].append(time.perf_counter() - w0)
             cpu[name].append(time.process_time() - c0)
-    peak_key = "jax_bf16" if precision == "bf16" else "jax_fp32"
+    # one peak for every side, the higher of the two libraries' matmul rates: the fractions are
+    # then of the same machine, and a slow matmul library cannot raise its own side's fraction
+    prec = "bf16" if precision == "bf16" else "fp32"
+    pk = max((v for k, v in peaks.items() if k.endswith(prec) and v), default=None)
+    rec["peak_gflops_used"] = pk
     for name in names:
         ms = 1000 * np.asarray(times[name])
         q1, med, q3 = np.percentile(ms, [25, 50, 75])
@@ -103,16 +116,33 @@ def bench_case(preset: str, size: str, precision: str, *, steps: int, warmup: in
         rec[f"{name}_cpu_ms_median"] = round(1000 * float(np.median(cpu[name])), 2)
         rec[f"{name}_seq_per_s"] = round(B / (med / 1000), 1)
         rec[f"{name}_gflops"] = round(rec["analytic_gflop"] / (med / 1000), 1)
-        pk = peaks.get(peak_key.replace("jax", "torch") if name == "torch" else peak_key)
         rec[f"{name}_fraction_of_peak"] = round(rec[f"{name}_gflops"] / pk, 3) if pk else None
     if "torch" in times:
         rec["speedup_vs_torch"] = round(rec["torch_ms_median"] / rec["jax_ms_median"], 3)
         rec["speedup_vs_torch_cpu"] = round(rec["torch_cpu_ms_median"] / rec["jax_cpu_ms_median"], 3)
+    if "torch_compiled" in times:
+        rec["speedup_vs_torch_compiled"] = round(rec["torch_compiled_ms_median"]
+                                                 / rec["jax_ms_median"], 3)
     if "jax_nnx" in times:
         rec["speedup_vs_nnx_layers"] = round(rec["jax_nnx_ms_median"] / rec["jax_ms_median"], 3)
     rec["analytic_gflop"] = round(rec["analytic_gflop"], 3)
     rec["xla_gflop"] = None if xf is None else round(rec["xla_gflop"], 3)
     return rec
+
+
+def compiled_twin(cfg, model_cfg, skeleton, precision, params, threads, batch, *,
+                  device: str = "cpu"):
+    """(a `TorchTrainStep` under torch.compile, already compiled by one step on `batch`, None)
+    or (None, why it cannot run here: the compiler's error, first line)."""
+    from posebert_jax.bench.torch_twin import TorchTrainStep
+    try:
+        st = TorchTrainStep(cfg, model_cfg, skeleton, precision=precision, params=params,
+                            threads=threads, compile=True, device=device)
+        st.step(batch)
+    except Exception as e:  # noqa: BLE001 - inductor fails in many ways (no compiler, no triton)
+        msg = (str(e).strip().splitlines() or [""])[0][:200]
+        return None, f"torch.compile failed: {type(e).__name__}: {msg}"
+    return st, None
 
 
 def dispatch_overhead_ms(reps: int = 50) -> tuple[float, float]:

@@ -2,7 +2,9 @@
 
     posebert-jax bench [--quick] [--json out.json] [--presets smpl lafan]
                        [--sizes B32xT16 B128xT16 B32xT64] [--precisions fp32 bf16] [--no-torch]
-                       [--threads 1] [--nnx-layers]
+                       [--threads 1] [--nnx-layers] [--torch-compile-step]
+                       [--loop [--loop-size B32xT16] [--loop-steps 20] [--torch-workers 2]
+                        [--no-torch-compile]]
 
 For every preset x size x precision: the full train step (forward, loss, backward, clipping,
 Adam) of ours (jitted, donated) and of `torch_twin.TorchTrainStep` (eager, fused Adam; bf16 =
@@ -18,7 +20,11 @@ the others, so what those layers are worth is measured in one run. One core, fai
 (XLA sizes its thread pool by the CPU affinity; `--threads` sets torch's).
 bf16 runs only where the hardware has bf16 matmul units (CPU flags amx_bf16 / avx512_bf16, or
 an accelerator); elsewhere its records say "skipped". Also: the data pipeline's windows/s
-against what the step consumes, and forward-kinematics throughput.
+against what the step consumes, and forward-kinematics throughput. `--loop` (`bench.loop`) times
+the whole training loop per preset: our data pipeline feeding our step against the twin fed by a
+torch DataLoader with worker processes (per window, batched, and batched under torch.compile).
+Every fraction of peak is of the higher of jax's and torch's matmul rates at that precision;
+`torch_threads` is torch.get_num_threads() as it ran.
 The machine is shared: compare ratios measured in one run, not absolute numbers across runs.
 """
 from __future__ import annotations
@@ -40,12 +46,14 @@ def format_table(records: list[dict], machine: dict) -> str:
              f" (1-min load {machine.get('load_avg_1min')}), torch threads "
              f"{machine.get('torch_threads') or 'default'}, {machine.get('wall_s')} s in all",
              f"matmul peak (best of n^3, n = {n}; GFLOP/s) measured before each case: "
-             "jax fp32 / torch fp32 [/ jax bf16 / torch bf16]",
+             "jax fp32 / torch fp32 [/ jax bf16 / torch bf16]; both fractions of peak are of the"
+             " higher one (used)",
              "",
              "| preset | size | prec | jax ms (IQR) | torch ms (IQR) | speedup (cpu) | jax cpu-ms |"
              " torch cpu-ms | jax seq/s | GFLOP/step (XLA) | jax GFLOP/s | of peak | torch of"
-             " peak | peaks | nnx-layers ms (ours vs it) | compile s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             " peak | peaks | nnx-layers ms (ours vs it) | compile s | torch.compile ms (ours vs"
+             " it) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in records:
         if r.get("skipped"):
             lines.append(f"| {r['preset']} | {r['size']} | {r['precision']} | skipped: "
@@ -56,6 +64,9 @@ def format_table(records: list[dict], machine: dict) -> str:
                                                      "torch_bf16") if k in pk)
         nnx_ms = (f"{r['jax_nnx_ms_median']:.1f} ({r['speedup_vs_nnx_layers']})"
                   if "jax_nnx_ms_median" in r else "-")
+
+        compiled = (f"{r['torch_compiled_ms_median']:.1f} ({r['speedup_vs_torch_compiled']})"
+                    if "torch_compiled_ms_median" in r else r.get("torch_compiled_skipped", "-"))
 
         def ms(name):
             if f"{name}_ms_median" not in r:
@@ -68,7 +79,8 @@ def format_table(records: list[dict], machine: dict) -> str:
             f"{r['jax_cpu_ms_median']:.0f} | {r.get('torch_cpu_ms_median', '-')} | "
             f"{r['jax_seq_per_s']:.0f} | {r['analytic_gflop']:.2f} ({r['xla_gflop']:.2f}) | "
             f"{r['jax_gflops']:.0f} | {r['jax_fraction_of_peak']} | "
-            f"{r.get('torch_fraction_of_peak', '-')} | {pks} | {nnx_ms} | {r['jax_compile_s']} |")
+            f"{r.get('torch_fraction_of_peak', '-')} | {pks} (used {r.get('peak_gflops_used')}) | "
+            f"{nnx_ms} | {r['jax_compile_s']} | {compiled} |")
     return "\n".join(lines)
 
 
@@ -84,7 +96,7 @@ def run(args) -> int:
     from posebert_jax.common.files import write_json
     from posebert_jax.config.presets import model_preset
     if args.quick:
-        steps, warmup = args.steps or 6, args.warmup or 2
+        steps, warmup = args.steps or 20, args.warmup or 2
     else:
         steps, warmup = args.steps or 20, args.warmup or 3
     machine = machine_info()  # starts jax's CPU client before torch sets up its thread pool
@@ -97,7 +109,7 @@ def run(args) -> int:
             with_torch = False
     if args.threads and with_torch:
         torch.set_num_threads(args.threads)
-    machine["torch_threads"] = args.threads or None
+    machine["torch_threads"] = torch.get_num_threads() if with_torch else None  # the real count
     hw = machine["bf16_hardware"]
     want_bf16 = bool(hw) and "bf16" in args.precisions
     t_start = time.perf_counter()
@@ -115,7 +127,8 @@ def run(args) -> int:
             continue
         peaks = measure_peaks(args.peak_n, bf16=want_bf16, with_torch=with_torch)
         r = bench_case(preset, size, prec, steps=steps, warmup=warmup, peaks=peaks,
-                       with_torch=with_torch, threads=args.threads, with_nnx=args.nnx_layers)
+                       with_torch=with_torch, threads=args.threads, with_nnx=args.nnx_layers,
+                       torch_compile=with_torch and args.torch_compile_step)
         records.append(r)
         tqdm.write(json.dumps(r))
     extras = {}
@@ -129,24 +142,39 @@ def run(args) -> int:
                               "step_consumes_windows_per_s": max(need) if need else None}
         extras["fk_frames_per_s"] = {p: round(fk_frames_per_s(model_preset(p).num_joints), 1)
                                      for p in args.presets}
+    loop_records = []
+    if args.loop:
+        from posebert_jax.bench.loop import format_loop_table, loop_case
+        for preset in args.presets:
+            B, T = parse_size(args.loop_size)
+            r = loop_case(preset, B, T, steps=max(args.loop_steps, 1), warmup=warmup,
+                          round_steps=args.loop_round, torch_workers=args.torch_workers,
+                          with_torch=with_torch, torch_compile=not args.no_torch_compile,
+                          threads=args.threads)
+            loop_records.append(r)
+            tqdm.write(json.dumps(r))
     machine["wall_s"] = round(time.perf_counter() - t_start, 1)
     table = format_table(records, machine)
     print("\n" + table)
+    if loop_records:
+        print("\nloop (our pipeline + step vs the twin fed by a DataLoader; steps/s, IQR of "
+              "ms/step over rounds):\n" + format_loop_table(loop_records))
     if extras:
         print("\n" + json.dumps(extras))
     if args.json:
-        write_json(args.json, {"machine": machine, "records": records, "extras": extras})
+        write_json(args.json, {"machine": machine, "records": records, "extras": extras,
+                               "loop": loop_records})
         print(f"wrote {args.json}")
     return 0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--quick", action="store_true", help="fewer steps (~10 min on 2 cores)")
+    p.add_argument("--quick", action="store_true", help="fewer warm-up steps")
     p.add_argument("--json", metavar="PATH", help="write {machine, records, extras} here")
     p.add_argument("--presets", nargs="+", default=list(PRESETS))
     p.add_argument("--sizes", nargs="+", default=list(SIZES), help="BxT, e.g. B32xT16")
     p.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=PRECISIONS)
-    p.add_argument("--steps", type=int, default=0, help="timed steps per side (default 20, quick 6)")
+    p.add_argument("--steps", type=int, default=0, help="timed steps per side (default 20)")
     p.add_argument("--warmup", type=int, default=0, help="untimed steps first (default 3, quick 2)")
     p.add_argument("--peak-n", type=int, nargs="+", default=[1024, 2048],
                    help="matmul sizes of the peak measurement (the best counts)")
@@ -159,6 +187,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-torch", action="store_true", help="time ours only")
     p.add_argument("--no-extras", action="store_true", help="skip the data-pipeline and FK numbers")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--loop", action="store_true",
+                   help="also time the whole loop per preset: our data pipeline feeding our step "
+                        "against the twin fed by a torch DataLoader with worker processes")
+    p.add_argument("--loop-size", default="B32xT16", help="BxT of the loop cases")
+    p.add_argument("--loop-steps", type=int, default=20, help="timed steps per loop side")
+    p.add_argument("--loop-round", type=int, default=2,
+                   help="steps per timed round of the loop (the IQR is over rounds)")
+    p.add_argument("--torch-workers", type=int, default=2,
+                   help="DataLoader worker processes of the twin's loop")
+    p.add_argument("--no-torch-compile", action="store_true",
+                   help="skip the loop's torch.compile column")
+    p.add_argument("--torch-compile-step", action="store_true",
+                   help="also time the twin's step under torch.compile in the step table")
 
 
 def main(argv=None) -> int:

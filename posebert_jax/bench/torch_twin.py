@@ -8,6 +8,11 @@ schedule). `load_jax_params` copies our parameters in, so a test can check that 
 agree on the same weights: the speed comparison is then between two implementations of one
 model, not two models. torch is imported lazily (optional extra `bench`).
 
+Written as a performance-minded torch user would: attention through
+`F.scaled_dot_product_attention`, the start filter one depthwise conv1d, the FK of the position
+loss one batched matmul per depth of the tree, fused Adam, foreach clipping; `compile=True` puts
+forward and loss through `torch.compile`.
+
 Not covered (the benchmark's presets do not use them; a clear error instead):
 predict_translation, the bi-GRU arch.
 """
@@ -16,6 +21,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from posebert_jax.maths.kinematics import tree_levels
 
 __all__ = ["TorchPoseBERT", "TorchTrainStep", "load_jax_params"]
 
@@ -50,10 +57,11 @@ def _build_module_classes():
             B, T, _ = x.shape
             qkv = self.to_qkv(x).view(B, T, 3, self.h, self.dh).permute(2, 0, 3, 1, 4)
             q, k, v = qkv[0], qkv[1], qkv[2]                                  # (B, H, T, Dh)
-            logits = (q @ k.transpose(-1, -2)).float() * self.dh ** -0.5
-            logits = logits.masked_fill(~key_mask[:, None, None, :], torch.finfo(torch.float32).min)
-            attn = logits.softmax(-1).to(v.dtype)
-            out = (attn @ v).transpose(1, 2).reshape(B, T, -1)
+            # an additive mask at the dtype's lowest value, not a boolean one: a window with no
+            # visible frame attends uniformly, as ours does, instead of giving NaN
+            bias = torch.where(key_mask, 0.0, torch.finfo(q.dtype).min).to(q.dtype)[:, None, None, :]
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
+            out = out.transpose(1, 2).reshape(B, T, -1)
             return F.dropout(self.to_out(out), self.p, self.training)
 
     class FeedForward(nn.Module):
@@ -107,17 +115,27 @@ def _sixd_to_rotmat(torch, x):
 
 def _roughness(torch, values, visible):
     if values.shape[1] < 3:
-        return torch.full(values.shape[:1], math.log(1e-8), dtype=values.dtype)
+        return torch.full(values.shape[:1], math.log(1e-8), dtype=values.dtype, device=values.device)
     d2 = values[:, 2:] - 2.0 * values[:, 1:-1] + values[:, :-2]
     vis3 = (visible[:, 2:] & visible[:, 1:-1] & visible[:, :-2]).to(values.dtype)
     per = (d2 ** 2).mean(-1)
     return torch.log((per * vis3).sum(1) / torch.clamp(vis3.sum(1), min=1.0) + 1e-8)
 
 
+def _edge_filter(torch, y, w):
+    """(B, T, C) filtered along T by the k taps `w` (k odd), edges repeated: one depthwise
+    conv1d (cross-correlation, like ours: tap i weighs frame t - k//2 + i)."""
+    B, T, C = y.shape
+    r = w.shape[0] // 2
+    x = torch.nn.functional.pad(y.transpose(1, 2), (r, r), mode="replicate")       # (B, C, T+2r)
+    out = torch.nn.functional.conv1d(x.reshape(B * C, 1, T + 2 * r), w.to(y.dtype).view(1, 1, -1))
+    return out.view(B, C, T).transpose(1, 2)
+
+
 def _fill(torch, values, visible, fallback, kind):
     """Masked frames from visible neighbours: "nearest" (ties -> earlier) or "linear"."""
     B, T, _ = values.shape
-    t = torch.arange(T)
+    t = torch.arange(T, device=values.device)
     if kind == "nearest":
         dist = (t[:, None] - t[None, :]).abs()
         dist = torch.where(visible[:, None, :], dist[None], torch.full_like(dist[None], T + 1))
@@ -135,14 +153,14 @@ def _fill(torch, values, visible, fallback, kind):
         w = torch.where(n > p, (t - p) / torch.clamp(n - p, min=1), torch.zeros(())).to(values.dtype)
         filled = vp + w[..., None] * (vn - vp)
     any_vis = visible.any(1)[:, None, None]
-    return torch.where(any_vis, filled, torch.as_tensor(fallback, dtype=values.dtype))
+    return torch.where(any_vis, filled, fallback.to(values.dtype))
 
 
 def _extrapolate(torch, values, visible, lam):
     """models.signal.extrapolate_ends: frames past the last / before the first visible frame move on by
     the damped end step."""
     B, T, C = values.shape
-    t = torch.arange(T, dtype=values.dtype)[None].expand(B, -1)
+    t = torch.arange(T, dtype=values.dtype, device=values.device)[None].expand(B, -1)
     last = torch.where(visible, t, torch.full_like(t, -1.0)).amax(1, keepdim=True)
     first = torch.where(visible, t, torch.full_like(t, float(T))).amin(1, keepdim=True)
 
@@ -198,10 +216,7 @@ def TorchPoseBERT(cfg):
                 return self.mean_pose.expand(B, T, -1)
             y = _fill(torch, inputs[..., :cfg.output_dim], visible, self.mean_pose, cfg.init_fill)
             if cfg.start_filter:
-                w = self.start_filter_logits.softmax(0)
-                r = cfg.start_filter // 2
-                pad = torch.cat([y[:, :1].expand(-1, r, -1), y, y[:, -1:].expand(-1, r, -1)], 1)
-                filt = sum(w[k] * pad[:, k:k + T] for k in range(cfg.start_filter))
+                filt = _edge_filter(torch, y, self.start_filter_logits.softmax(0))
                 if cfg.start_filter_gate:
                     rough = _roughness(torch, y, visible) if rough is None else rough
                     g = torch.sigmoid(self.start_gate[0] * rough + self.start_gate[1])[:, None, None]
@@ -221,7 +236,7 @@ def TorchPoseBERT(cfg):
                 x = x + self.pos_embedding[:, :T]
             elif cfg.pos_encoding == "sine":
                 from posebert_jax.models.signal import sine_positional_encoding
-                x = x + torch.as_tensor(sine_positional_encoding(T, cfg.dim))[None]
+                x = x + torch.as_tensor(sine_positional_encoding(T, cfg.dim), device=x.device)[None]
             rough = None
             if cfg.noise_conditioning:
                 rough = _roughness(torch, inputs[..., :cfg.output_dim], visible)
@@ -297,27 +312,35 @@ def load_jax_params(twin, params) -> None:
         raise KeyError(f"{_FILE}: twin parameters not set from ours: {missing}")
 
 
-def _fk_root_at_origin(torch, rotmats, offsets, parents):
-    """(..., J, 3, 3) local rotations -> (..., J, 3) positions, root at the origin."""
-    G, P = [rotmats[..., 0, :, :]], [torch.zeros(rotmats.shape[:-3] + (3,), dtype=rotmats.dtype)]
-    for j in range(1, len(parents)):
-        p = parents[j]
-        P.append(P[p] + (G[p] @ offsets[j][:, None])[..., 0])
-        G.append(G[p] @ rotmats[..., j, :, :])
-    return torch.stack(P, -2)
+def _fk_root_at_origin(torch, rotmats, offsets, levels):
+    """(..., J, 3, 3) local rotations -> (..., J, 3) positions, root at the origin: one batched
+    matmul per depth of the tree (`maths.kinematics.tree_levels`), the joints of a level at once."""
+    lv, parent_pos, inverse = levels
+    G = [rotmats[..., list(lv[0]), :, :]]
+    P = [torch.zeros(rotmats.shape[:-3] + (len(lv[0]), 3), dtype=rotmats.dtype,
+                      device=rotmats.device)]
+    for d in range(1, len(lv)):
+        pp = list(parent_pos[d])
+        Gp, Pp = G[-1][..., pp, :, :], P[-1][..., pp, :]
+        P.append(Pp + (Gp @ offsets[list(lv[d])][..., None])[..., 0])
+        G.append(Gp @ rotmats[..., list(lv[d]), :, :])
+    return torch.cat(P, -2)[..., list(inverse), :]
 
 
 class TorchTrainStep:
     """One train step of the twin: forward, the loss, backward, clip, fused Adam, lr schedule.
 
     step(batch) with batch a dict of torch tensors (inputs, mask, valid, target_rotmats) ->
-    loss (float tensor). precision "bf16" runs the forward and backward under CPU autocast.
+    loss (float tensor). precision "bf16" runs the forward and backward under autocast.
+    compile=True: forward and loss through `torch.compile` (the first steps pay its compile).
+    device: "cpu", or "cuda" for the GPU check (batches must then be on that device).
     """
 
     def __init__(self, cfg, model_cfg, skeleton=None, *, precision: str = "fp32", params=None,
-                 threads: int | None = None):
+                 threads: int | None = None, compile: bool = False, device: str = "cpu"):
         torch = _torch()
         self.torch = torch
+        self.device = device
         if threads:
             torch.set_num_threads(threads)
         torch.manual_seed(cfg.train.seed)
@@ -325,6 +348,7 @@ class TorchTrainStep:
         if params is not None:
             load_jax_params(self.model, params)
         self.model.train()
+        self.model.to(device)
         o, t = cfg.optim, cfg.train
         adam = torch.optim.AdamW if o.weight_decay else torch.optim.Adam  # optax.adamw / adam
         self.opt = adam(self.model.parameters(), lr=o.lr, betas=(o.b1, o.b2),
@@ -338,8 +362,15 @@ class TorchTrainStep:
         if skeleton is not None:
             off = np.asarray(skeleton.offsets, np.float32).copy()
             off[0] = 0.0
-            self.offsets, self.parents = torch.as_tensor(off), tuple(skeleton.parents)
+            self.offsets = torch.as_tensor(off)
+            self.levels = tree_levels(tuple(skeleton.parents))
         self.n = 0
+        if device != "cpu":
+            if skeleton is not None:
+                self.offsets = self.offsets.to(device)
+        # torch.compile (inductor) traces forward + loss once and fuses it; backward follows
+        # through AOTAutograd. Needs a C++ compiler on CPU: `compile_error` says why it cannot run.
+        self._forward_loss = torch.compile(self.forward_loss) if compile else self.forward_loss
 
     def lr(self, step: int) -> float:
         """The optax schedule of `training.step.make_optimizer`, in closed form."""
@@ -360,20 +391,25 @@ class TorchTrainStep:
         sq = ((out["rotmats"] - batch["target_rotmats"]) ** 2).sum((-3, -2, -1))
         total = (w * sq).sum(-1).mean()
         if self.position_weight:
-            p = _fk_root_at_origin(torch, out["rotmats"], self.offsets, self.parents)
+            p = _fk_root_at_origin(torch, out["rotmats"], self.offsets, self.levels)
             with torch.no_grad():
-                pg = _fk_root_at_origin(torch, batch["target_rotmats"], self.offsets, self.parents)
+                pg = _fk_root_at_origin(torch, batch["target_rotmats"], self.offsets, self.levels)
             total = total + self.position_weight * (w * ((p - pg) ** 2).sum((-2, -1))).sum(-1).mean()
         return total
+
+    def forward_loss(self, batch):
+        """The differentiable part of the step (what `compile=True` hands to torch.compile)."""
+        torch = self.torch
+        with torch.autocast(self.device, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            out = self.model(batch["inputs"], batch["mask"] * batch["valid"])
+        return self.loss({k: v.float() for k, v in out.items()}, batch)
 
     def step(self, batch):
         torch = self.torch
         for g in self.opt.param_groups:
             g["lr"] = self.lr(self.n)
         self.opt.zero_grad(set_to_none=True)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-            out = self.model(batch["inputs"], batch["mask"] * batch["valid"])
-        loss = self.loss({k: v.float() for k, v in out.items()}, batch)
+        loss = self._forward_loss(batch)
         loss.backward()
         if self.clip:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.clip, foreach=True)
