@@ -41,7 +41,8 @@ def cmd_train(args) -> int:
                            auto=args.distributed)  # before any JAX computation; no-op alone
     from posebert_jax.training.train import train_and_evaluate
     cfg = _resolved_config(args)
-    res = train_and_evaluate(cfg, args.workdir, progress=not args.no_progress)
+    res = train_and_evaluate(cfg, args.workdir, progress=not args.no_progress,
+                             accept_store_change=args.accept_store_change)
     print(f"trained {res['steps']} steps in {res['seconds']:.0f}s "
           f"({res['ms_per_step']:.1f} ms/step); best val loss {res['best_val_loss']} at step "
           f"{res['best_step']}; work dir: {args.workdir}")
@@ -277,6 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workdir", required=True, help="run folder: config.json, metrics.jsonl, "
                                                      "checkpoints/, best/")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--accept-store-change", action="store_true",
+                   help="resume although the store changed since the run started "
+                        "(store_fingerprint.json in the work dir)")
     g = p.add_argument_group("several hosts (one process per host; README: Several devices and hosts)")
     g.add_argument("--distributed", action="store_true",
                    help="join a multi-host run, letting JAX detect SLURM / Open MPI / Kubernetes")
@@ -416,8 +420,9 @@ def main(argv: list[str] | None = None) -> int:
               f"`posebert-jax {' '.join(argv if argv is not None else sys.argv[1:])}`: the input "
               f"or the config asks for more than this machine has", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"posebert-jax {args.command}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:  # a first signal saved a checkpoint: its message says where
+        print(f"posebert-jax {args.command}: interrupted" + (f": {e}" if str(e) else ""),
+              file=sys.stderr)
         return 130
     except ValueError as e:  # likely bad input too, but keep the traceback one flag away
         if args.verbose:

@@ -21,7 +21,7 @@ jax.config.update("jax_disable_most_optimizations", True)
 
 def pytest_configure(config):
     from posebert_jax.training.compile_cache import ENV, enable_compile_cache
-    if config.cache is not None:  # `-p no:cacheprovider`: the user's cache dir, as the CLI does
+    if getattr(config, "cache", None) is not None:  # `-p no:cacheprovider`: the user's cache dir, as the CLI does
         os.environ.setdefault(ENV, str(config.cache.mkdir("xla")))
     # Exported to os.environ: the CLI, sweep and multi-process tests' children share it.
     enable_compile_cache(min_compile_secs=0.1)

@@ -5,8 +5,10 @@ The crash is injected by monkeypatching every write point of the loop (Orbax sta
 manifest, commit rename, prune, metrics rows) to raise before it writes; a real `kill -9` of a
 `posebert-jax train` subprocess is checked at the two dangerous moments as well.
 """
+import hashlib
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -123,13 +125,51 @@ def _key_crash_points(calls, best_step):
     })
 
 
+SAMPLED = 4  # write points drawn per source tree, besides the dangerous ones
+
+
+def _source_seed() -> str:
+    """A hash of the package's source: the sample of write points changes with every change of
+    the code (and is the same for the same code, so a failure reproduces);
+    POSEBERT_CRASH_SEED overrides it."""
+    if os.environ.get("POSEBERT_CRASH_SEED"):
+        return os.environ["POSEBERT_CRASH_SEED"]
+    root = Path(ckpt_mod.__file__).parents[1]
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _crash_points(calls, best_step) -> list[int]:
+    """Every write in the slow suite (POSEBERT_SLOW_TESTS=1); otherwise the dangerous ones and
+    SAMPLED others drawn from the source's hash."""
+    if os.environ.get("POSEBERT_SLOW_TESTS"):
+        return list(range(len(calls)))
+    key = _key_crash_points(calls, best_step)
+    others = [i for i in range(len(calls)) if i not in key]
+    drawn = random.Random(_source_seed()).sample(others, min(SAMPLED, len(others)))
+    return sorted(set(key) | set(drawn))
+
+
+def test_the_sampled_write_points_change_with_the_source(reference, monkeypatch):
+    calls, best = reference[2], reference[0]["best_step"]
+    monkeypatch.delenv("POSEBERT_SLOW_TESTS", raising=False)  # the default suite's sample
+    assert set(_key_crash_points(calls, best)) < set(_crash_points(calls, best))
+    samples = set()
+    for seed in ("a", "b", "c", "d"):
+        monkeypatch.setenv("POSEBERT_CRASH_SEED", seed)
+        samples.add(tuple(_crash_points(calls, best)))
+    assert len(samples) > 1
+
+
 def test_a_crash_at_any_write_resumes_to_the_uninterrupted_run(reference, store_path,
                                                               trainer_cache, tmp_path, monkeypatch):
-    """Every write in the slow suite (POSEBERT_SLOW_TESTS=1), the dangerous ones otherwise."""
+    """Every write in the slow suite (POSEBERT_SLOW_TESTS=1); the dangerous ones and a sample
+    that changes with the source otherwise (`_crash_points`)."""
     ref_res, ref_summary, calls, extra = reference
     monkeypatch.setattr(train_mod, "Trainer", trainer_cache)
-    points = (range(len(calls)) if os.environ.get("POSEBERT_SLOW_TESTS") else
-              _key_crash_points(calls, ref_res["best_step"]))
+    points = _crash_points(calls, ref_res["best_step"])
     for k in points:
         wd = tmp_path / f"crash{k}"
         with monkeypatch.context() as mp:
@@ -137,7 +177,7 @@ def test_a_crash_at_any_write_resumes_to_the_uninterrupted_run(reference, store_
             with pytest.raises(Crash):
                 train_and_evaluate(_cfg(store_path, *extra), wd, progress=False)
         res = train_and_evaluate(_cfg(store_path, *extra), wd, progress=False)
-        where = f"crash before write {k} ({calls[k]})"
+        where = f"crash before write {k} ({calls[k]}; POSEBERT_CRASH_SEED={_source_seed()})"
         assert _summary(res, wd) == ref_summary, where
         assert same_arrays(res["last_params"], ref_res["last_params"]), where
         assert same_arrays(res["params"], ref_res["params"]), where

@@ -1,8 +1,10 @@
 """`evaluate` refuses what it cannot score honestly before any work (a store on another
 skeleton, a store with another joint count, a --json folder that does not exist) and records
 which checkpoint it scored."""
+import dataclasses
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -99,3 +101,22 @@ def test_skeleton_differences_hand_cases():
     c = Skeleton(a.names, a.parents, a.offsets + np.array([0, 0, 0.5]))
     assert skeleton_differences(a, c, offsets=False) == []
     assert "rest offsets differ" in skeleton_differences(a, c)[0]
+
+
+def test_a_run_saves_its_skeleton_and_is_compared_with_it_after_its_store_moved(run, tmp_path):
+    import shutil
+
+    from posebert_jax.config.loading import load_config
+    from posebert_jax.evaluation.trained import SKELETON_FILE, trained_skeleton
+    wd = Path(run[0])
+    assert Skeleton.from_dict(json.loads((wd / SKELETON_FILE).read_text())) == TINY_SKELETON
+    moved = tmp_path / "copy"
+    shutil.copytree(wd, moved)
+    cfg = load_config(str(moved / "config.json"))
+    (moved / SKELETON_FILE).unlink()
+    gone = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, store=str(tmp_path / "nope")))
+    sk, why = trained_skeleton(moved, gone)
+    assert sk is None and SKELETON_FILE in why  # without the saved file: unknown, never guessed
+    shutil.copy(wd / SKELETON_FILE, moved / SKELETON_FILE)
+    sk, where = trained_skeleton(moved, gone)
+    assert sk == TINY_SKELETON and where.endswith(SKELETON_FILE)

@@ -23,9 +23,12 @@ def same_arrays(a, b) -> bool:
                                       for x, y in zip(la, lb))
 
 
+TIMING_KEYS = ("steps_per_s", "loop_ms", "step_ms", "loop_over_step")
+
+
 def rows(history):
     """Train / val rows without their timing ("run" rows describe each (re)start's devices)."""
-    return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in history
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in history
             if r["kind"] in ("train", "val")]
 
 

@@ -293,6 +293,22 @@ def _check_compatible(folder: Path, saved: dict, current: dict) -> None:
         raise CheckpointError(f"{folder}: checkpoint was made by an incompatible config: " + "; ".join(diffs))
 
 
+def _difference(key: str, saved, now) -> str:
+    """One line for a key that differs; a long list (the mean pose: 6 floats per joint) is
+    summarised, never printed whole."""
+    if isinstance(saved, list) and isinstance(now, list) and max(len(saved), len(now)) > 8:
+        if len(saved) != len(now):
+            return f"{key}: {len(saved)} values in the checkpoint vs {len(now)} now"
+        try:
+            gap = max(abs(float(x) - float(y)) for x, y in zip(saved, now))
+            what = "the mean pose differs" if key.endswith("mean_pose") else "differs"
+            return (f"{key}: {what} ({sum(x != y for x, y in zip(saved, now))} of {len(now)} "
+                    f"values, by up to {gap:.3g})")
+        except (TypeError, ValueError):
+            return f"{key}: differs"
+    return f"{key}: checkpoint {saved!r} vs now {now!r}"
+
+
 def config_differences(saved: dict, current: dict) -> list[str]:
     """What differs between a saved and a current config dict on the keys a resume may not
     change (`RESUMABLE_CHANGES` excepted), one "key: checkpoint X vs now Y" line each."""
@@ -301,7 +317,7 @@ def config_differences(saved: dict, current: dict) -> list[str]:
     # fields default to the old behaviour, so the checkpoint had the default.
     defaults = _config_defaults()
     a.update({k: defaults[k] for k in b if k not in a and k in defaults})
-    diffs = [f"{k}: checkpoint {a.get(k)!r} vs now {b.get(k)!r}" for k in sorted(set(a) | set(b))
+    diffs = [_difference(k, a.get(k), b.get(k)) for k in sorted(set(a) | set(b))
              if k not in RESUMABLE_CHANGES and json.dumps(a.get(k)) != json.dumps(b.get(k))]
     # A cosine schedule whose horizon is train.steps would bend differently after a resume.
     if (b.get("optim.schedule") == "cosine" and not b.get("optim.decay_steps")

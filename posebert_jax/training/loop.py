@@ -10,12 +10,19 @@
 validation and early stopping, saves and prunes that run's checkpoints. Everything a decision
 depends on is in the book's `LoopState`, saved whole in every checkpoint, so a resumed run
 (`resume`) takes every decision the uninterrupted one would, whichever runner trains it.
+
+The first SIGINT or SIGTERM lets the current step finish, saves a checkpoint of every running
+run at that step and raises `TrainingInterrupted` (a KeyboardInterrupt); a second one stops at
+once. A work dir records its store's fingerprint (`data.fingerprint`) when a run starts; a
+resume on a store whose splits, sequence table or skeleton changed is refused unless accepted.
 """
 from __future__ import annotations
 
 import dataclasses
 import logging
 import math
+import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -25,12 +32,48 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from posebert_jax.common.files import read_json, write_json
 from posebert_jax.config.loading import save_config, to_dict
 from posebert_jax.config.sections import Config
+from posebert_jax.data.fingerprint import fingerprint_changes
 from posebert_jax.training import parallel
 from posebert_jax.training.checkpoint import CheckpointError, RunCheckpointer, verify
 from posebert_jax.training.step import TrainState
 from posebert_jax.training.workdir import METRICS_NAME, MetricsLog, read_metrics, truncate_metrics
+
+FINGERPRINT_NAME = "store_fingerprint.json"
+SKELETON_NAME = "skeleton.json"  # = evaluation.trained.SKELETON_FILE (the floor above reads it)
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """A SIGINT / SIGTERM stopped training after a step, once a checkpoint of it was saved."""
+
+
+class _StopOnSignal:
+    """While active (main thread only: Python runs handlers there), the first SIGINT / SIGTERM
+    is recorded for the loop to stop at the end of the step (after a checkpoint); a second one
+    raises KeyboardInterrupt where the program is."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.received: str | None = None
+        self._previous: dict = {}
+
+    def _handle(self, signum, frame):
+        if self.received is not None:
+            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}: stopped at once")
+        self.received = signal.Signals(signum).name
+
+    def __enter__(self) -> "_StopOnSignal":
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._previous.items():
+            signal.signal(s, h)
 
 log = logging.getLogger(__name__)
 
@@ -140,9 +183,14 @@ class RunBook:
     yet live on the runner's side (on the device until a log step); a checkpoint carries them in
     `LoopState.pending`, and after a resume they are `carried` into the next average."""
 
-    def __init__(self, cfg: Config, workdir: Path, trainer, data_iter, val_batches: list):
+    def __init__(self, cfg: Config, workdir: Path, trainer, data_iter, val_batches: list, *,
+                 store_fingerprint: dict | None = None, accept_store_change: bool = False,
+                 skeleton=None):
         self.cfg, self.workdir, self.trainer = cfg, Path(workdir), trainer
         self.data_iter, self.val_batches = data_iter, val_batches
+        self.store_fingerprint, self.accept_store_change = store_fingerprint, accept_store_change
+        self.skeleton = skeleton  # saved with the run: evaluate / refine compare files against it
+        self.saved_step: int | None = None  # the step of the newest checkpoints/ save
         self.cfg_dict = to_dict(cfg)
         self.ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best)
         self.loop = LoopState()
@@ -161,17 +209,46 @@ class RunBook:
 
     def open(self) -> TrainState:
         """Resumes the run (see `resume`), truncates metrics.jsonl to its step and writes
-        config.json; returns the train state to continue from."""
+        config.json and the store's fingerprint; returns the train state to continue from."""
+        self._check_store()
         self.loop, state = resume(self.workdir, self.cfg, self.cfg_dict, self.trainer, self.ckpt,
                                   self.data_iter)
         self.carried = jax.device_get(list(self.loop.pending))
         if parallel.is_primary():  # the one process that writes the run's files
             truncate_metrics(self.workdir, self.loop.step)  # rows past the checkpoint come again
             save_config(self.cfg, self.workdir / "config.json")
+            if self.store_fingerprint is not None:
+                write_json(self.workdir / FINGERPRINT_NAME, self.store_fingerprint)
+            if self.skeleton is not None:  # read back by evaluation.trained, also when the store moves
+                write_json(self.workdir / SKELETON_NAME, self.skeleton.to_dict())
         if self.loop.stopped:
             log.info("%s: the run already stopped at step %d (%s); use a new work dir to train on",
                      self.workdir, self.loop.step, self.loop.stopped)
         return state
+
+    def _check_store(self) -> None:
+        """Refuses to resume on a store other than the one the run's checkpoints were trained
+        on (unless accepted). A work dir without a fingerprint resumes as it is (and gets one)."""
+        path = self.workdir / FINGERPRINT_NAME
+        if (self.store_fingerprint is None or not path.is_file()
+                or not (self.ckpt.steps() or self.ckpt.steps(best=True))):
+            return
+        try:
+            saved = read_json(path)
+            changes = fingerprint_changes(saved, self.store_fingerprint)
+        except (ValueError, AttributeError) as e:
+            raise CheckpointError(f"{path}: not a store fingerprint ({e})") from e
+        if not changes:
+            return
+        what = (f"the store {self.cfg.data.store} is not the one this run was trained on: "
+                f"{', '.join(changes)} changed")
+        if self.accept_store_change:
+            log.warning("%s: %s; resuming on it as asked", self.workdir, what)
+            return
+        raise CheckpointError(
+            f"{path}: {what}; resuming would train (and compare validation losses for best/) on "
+            f"other data: train in a new work dir, or accept the change knowingly "
+            f"(accept_store_change=True, `posebert-jax train --accept-store-change`)")
 
     def start(self, record: dict, now: float) -> None:
         """Opens metrics.jsonl and, when there is training left, logs this (re)start's `record`."""
@@ -181,14 +258,19 @@ class RunBook:
         self.t_last, self.s_last = now, self.loop.step
 
     def log_train(self, step: int, rows: list[dict], now: float, t0: float, *,
-                  stop_on_nonfinite: bool) -> dict:
-        """Writes the average of the host `rows` (the steps since the last row) and returns it.
-        A non-finite loss raises FloatingPointError, or stops this run with
-        `stop_on_nonfinite` (a vmapped member, whose group trains on)."""
+                  stop_on_nonfinite: bool, step_ms: float) -> dict:
+        """Writes the average of the host `rows` (the steps since the last row) and returns it,
+        with the timing of the interval (see `run_loop`). A non-finite loss raises
+        FloatingPointError, or stops this run with `stop_on_nonfinite` (a vmapped member, whose
+        group trains on)."""
         rows = self.carried + rows
         self.carried = []
         avg = {k: float(np.mean([h[k] for h in rows])) for k in rows[0]}
-        avg["steps_per_s"] = (step - self.s_last) / max(now - self.t_last, 1e-9)
+        seconds = max(now - self.t_last, 1e-9)
+        avg["steps_per_s"] = (step - self.s_last) / seconds
+        avg["loop_ms"] = 1000 * seconds / max(step - self.s_last, 1)
+        avg["step_ms"] = step_ms
+        avg["loop_over_step"] = avg["loop_ms"] / max(step_ms, 1e-9)
         self.t_last, self.s_last = now, step
         if not math.isfinite(avg["loss"]):
             if not stop_on_nonfinite:
@@ -229,6 +311,8 @@ class RunBook:
 
     def save(self, state: RunnerState, k: int, *, best: bool = False) -> None:
         """Checkpoints (or best/) this run at its step, with the metrics not logged yet."""
+        if not best:
+            self.saved_step = self.loop.step
         self.loop.pending = self.carried + state.pending_of(k)
         tree = self.trainer.checkpoint_tree(
             TrainState(state.params_of(k), state.opt_state_of(k), self.loop.step))
@@ -255,6 +339,18 @@ def run_loop(books: list[RunBook], params, opt_state, step_fn, next_batch: Calla
     (the program's shapes are shared) but is never logged or saved again: its dir holds the
     state it stopped with. record: the "run" row of this (re)start. show_losses: the loss on the
     progress bar and a line per validation (a lone run).
+
+    Each train row tells where the time of its log interval went:
+      loop_ms         wall time per step of the loop over the interval (1000 / steps_per_s):
+                      the step, the data, validation, checkpoints, logging;
+      step_ms         the jitted step alone on a batch that is ready: the interval's last step,
+                      timed from its dispatch to its metrics on the host, after the device has
+                      finished the steps before it (the one extra sync of an interval; steps
+                      are otherwise dispatched without waiting);
+      loop_over_step  loop_ms / step_ms: 1.0 when the loop costs nothing besides the step.
+
+    The first SIGINT / SIGTERM finishes the step, saves a checkpoint of each running run at
+    it (unless the step just saved one) and raises TrainingInterrupted; a second stops at once.
     Returns (params, opt_state, seconds of training, step it started from)."""
     t = books[0].cfg.train
     live = RunnerState(params, opt_state, member or _whole)
@@ -266,31 +362,54 @@ def run_loop(books: list[RunBook], params, opt_state, step_fn, next_batch: Calla
         b.start(record, t0)
     say = bar.write if show_losses else None
     try:
-        while step < t.steps and not all(b.loop.stopped for b in books):
-            batch = next_batch()
-            live.params, live.opt_state, m = step_fn(live.params, live.opt_state, batch,
-                                                     jnp.asarray(step))
-            live.pending.append(m)
-            step += 1
-            last = step == t.steps
-            running = [(k, b) for k, b in enumerate(books) if not b.loop.stopped]
-            for _, b in running:
-                b.loop.step = step
-            if step % t.log_every == 0 or last:
-                host = jax.device_get(live.pending)  # the loop's one host sync per log step
-                live.pending = []
-                now = time.perf_counter()
-                avgs = [b.log_train(step, live.rows_of(host, k), now, t0,
-                                    stop_on_nonfinite=stop_on_nonfinite) for k, b in running]
-                if show_losses:
-                    bar.set_postfix(loss=f"{avgs[0]['loss']:.4g}",
-                                    it_s=f"{avgs[0]['steps_per_s']:.1f}")
-            bar.update(1)
-            for k, b in running:
-                b.after_step(step, last, live, k, say)
+        with _StopOnSignal() as stop:
+            while step < t.steps and not all(b.loop.stopped for b in books):
+                batch = next_batch()
+                log_step = (step + 1) % t.log_every == 0 or step + 1 == t.steps
+                if log_step:  # the steps before finished, so the clock sees this step alone
+                    jax.block_until_ready((live.params, live.opt_state, live.pending))
+                    t_step = time.perf_counter()
+                live.params, live.opt_state, m = step_fn(live.params, live.opt_state, batch,
+                                                         jnp.asarray(step))
+                live.pending.append(m)
+                step += 1
+                last = step == t.steps
+                running = [(k, b) for k, b in enumerate(books) if not b.loop.stopped]
+                for _, b in running:
+                    b.loop.step = step
+                if log_step:
+                    host = jax.device_get(live.pending)  # the loop's one host sync per log step
+                    live.pending = []
+                    now = time.perf_counter()
+                    step_ms = 1000 * (now - t_step)
+                    avgs = [b.log_train(step, live.rows_of(host, k), now, t0, step_ms=step_ms,
+                                        stop_on_nonfinite=stop_on_nonfinite) for k, b in running]
+                    if show_losses:
+                        bar.set_postfix(loss=f"{avgs[0]['loss']:.4g}",
+                                        it_s=f"{avgs[0]['steps_per_s']:.1f}")
+                bar.update(1)
+                for k, b in running:
+                    b.after_step(step, last, live, k, say)
+                if stop.received and not last:
+                    _save_and_stop(books, live, step, stop.received)
     finally:
         bar.close()
         for b in books:
             if b.mlog is not None:
                 b.mlog.close()
     return live.params, live.opt_state, time.perf_counter() - t0, start_step
+
+
+def _save_and_stop(books: list[RunBook], live: RunnerState, step: int, signame: str) -> None:
+    """Checkpoints every running run at `step` (unless it just did) and raises TrainingInterrupted."""
+    saved = []
+    for k, b in enumerate(books):
+        if b.loop.stopped:
+            continue
+        if b.saved_step != step:
+            b.save(live, k)
+            b.ckpt.prune(best_step=b.keep_best_step)
+        saved.append(str(b.ckpt.folder(step)))
+    where = ", ".join(saved) if len(saved) <= 2 else f"{saved[0]} and {len(saved) - 1} more"
+    raise TrainingInterrupted(f"{signame}: stopped after step {step}, saved {where or 'nothing'}; "
+                              f"run the same command to resume")

@@ -141,7 +141,7 @@ def member_hparams(cfgs: list[Config]) -> dict:
 
 # ------------------------------------------------------------------------------ the runner
 def train_vmapped(cfgs: list[Config], workdirs: list[str | Path], *, store=None,
-                  progress: bool = True) -> list[dict]:
+                  progress: bool = True, accept_store_change: bool = False) -> list[dict]:
     """Trains K configs (one vmapped group, see `check_group`) in their own work dirs.
 
     Each dir gets what `train_and_evaluate` writes (config.json, metrics.jsonl, checkpoints/,
@@ -152,9 +152,10 @@ def train_vmapped(cfgs: list[Config], workdirs: list[str | Path], *, store=None,
     """
     from posebert_jax.data import pipeline as data_lib
     from posebert_jax.data.derived import resolve_model_config
+    from posebert_jax.data.fingerprint import store_fingerprint
     from posebert_jax.training.loop import RunBook, run_loop
     from posebert_jax.training.train import Trainer, make_val_batches, open_store
-    from posebert_jax.training.workdir import WorkdirLock
+    from posebert_jax.training.workdir import WorkdirLock, refuse_linked_run_files
 
     if len(cfgs) != len(workdirs):
         raise MultiRunError(f"{len(cfgs)} configs for {len(workdirs)} work dirs")
@@ -164,6 +165,7 @@ def train_vmapped(cfgs: list[Config], workdirs: list[str | Path], *, store=None,
     store = open_store(cfgs[0]) if store is None else store
     model_cfg = resolve_model_config(cfgs[0], store)
     cfgs = [dataclasses.replace(c, model=model_cfg) for c in cfgs]
+    fingerprint = store_fingerprint(store)
     books, states = [], []
     with ExitStack() as locks:
         for cfg, wd in zip(cfgs, workdirs):
@@ -172,8 +174,10 @@ def train_vmapped(cfgs: list[Config], workdirs: list[str | Path], *, store=None,
             ds = data_lib.make_train_dataset(cfg, store)
             val = make_val_batches(cfg, store) if cfg.train.eval_every else []
             wd.mkdir(parents=True, exist_ok=True)
+            refuse_linked_run_files(wd)
             locks.enter_context(WorkdirLock(wd))
-            books.append(RunBook(cfg, wd, trainer, iter(ds), val))
+            books.append(RunBook(cfg, wd, trainer, iter(ds), val, store_fingerprint=fingerprint,
+                                 accept_store_change=accept_store_change, skeleton=store.skeleton))
             states.append(books[-1].open())
         steps0 = {b.loop.step for b in books}
         if len(steps0) != 1:

@@ -26,6 +26,7 @@ from posebert_jax.config.loading import to_dict
 from posebert_jax.config.sections import Config, PoseBERTConfig
 from posebert_jax.data import pipeline as data_lib
 from posebert_jax.data.derived import resolve_model_config
+from posebert_jax.data.fingerprint import store_fingerprint
 from posebert_jax.data.store import MotionStore
 from posebert_jax.maths.kinematics import positions_root_at_origin
 from posebert_jax.models.build import build_model
@@ -35,7 +36,7 @@ from posebert_jax.training.loop import RunBook, run_loop
 from posebert_jax.training.precision import resolve_precision
 from posebert_jax.training.step import (LossSettings, TrainState, eval_step, make_optimizer,
                                         predict, train_step)
-from posebert_jax.training.workdir import WorkdirLock, read_metrics
+from posebert_jax.training.workdir import WorkdirLock, read_metrics, refuse_linked_run_files
 
 __all__ = ["Trainer", "TrainState", "to_device", "make_val_batches", "train_and_evaluate",
            "load_trained", "read_metrics"]
@@ -110,11 +111,13 @@ def open_store(cfg: Config) -> MotionStore:
 
 
 def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore | None = None,
-                       progress: bool = True) -> dict:
+                       progress: bool = True, accept_store_change: bool = False) -> dict:
     """Trains `cfg` in `workdir`, resuming from its newest intact checkpoint when there is one.
 
     Everything that can reject the config (store, model, data pipeline) runs before the work dir
-    is created; the work dir is locked for the run (a second `train` on it is refused).
+    is created; the work dir is locked for the run (a second `train` on it is refused), and a
+    run file that is a link (a `cp -rs` copy of a run) is refused. A resume on a store whose
+    content changed since the run started is refused unless `accept_store_change`.
 
     Returns {"trainer", "params" (best/ by validation when kept, else the last), "last_params",
     "model_config", "config" (resolved), "steps" (steps trained), "best_step", "best_val_loss"
@@ -130,10 +133,14 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
     ds = data_lib.make_train_dataset(cfg, store, **dp.stream_kwargs())
     val_batches = [dp.put_batch(b, same_on_every_process=True)
                    for b in (make_val_batches(cfg, store) if cfg.train.eval_every else [])]
+    fingerprint = store_fingerprint(store)
     workdir.mkdir(parents=True, exist_ok=True)
+    refuse_linked_run_files(workdir)
     with parallel.on_primary(WorkdirLock(workdir)):  # several processes: process 0 holds it
         data_iter = iter(ds)
-        book = RunBook(cfg, workdir, trainer, data_iter, val_batches)
+        book = RunBook(cfg, workdir, trainer, data_iter, val_batches,
+                       store_fingerprint=fingerprint, accept_store_change=accept_store_change,
+                       skeleton=store.skeleton)
         state = book.open()
         params, opt_state = dp.replicate((state.params, state.opt_state))  # on every device
         params, opt_state, seconds, start_step = run_loop(

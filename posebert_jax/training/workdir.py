@@ -4,6 +4,11 @@
     workdir/config.json     the resolved config of the run (written atomically)
     workdir/metrics.jsonl   one JSON object per line: {"step", "kind": "train"|"val", ...}
 
+A run writes only inside its own work dir: a lock or metrics file that is a symbolic link (a
+`cp -rs` copy of another run, or a link planted in a shared runs folder) is refused, never
+followed, and so is a linked checkpoints/ or best/ folder (`refuse_linked_run_files`); the files
+written atomically (config.json, the store fingerprint) replace a link by a file of their own.
+
 Every rewrite goes through `atomic_write` (temporary file + fsync + os.replace), so a kill leaves
 either the old or the new file, never a truncated one; appends are flushed and fsynced per row,
 and a row torn by a kill (the file's last line, with no newline) is dropped on resume.
@@ -11,11 +16,13 @@ and a row torn by a kill (the file's last line, with no newline) is dropped on r
 from __future__ import annotations
 
 import datetime
+import errno
 import fcntl
 import json
 import logging
 import os
 import socket
+import stat
 import sys
 from pathlib import Path
 
@@ -31,6 +38,61 @@ class WorkdirBusy(RuntimeError):
     """Another live process holds the work dir's lock."""
 
 
+class LinkedRunFile(WorkdirBusy):
+    """A file or folder the run would write is a link (or not a regular file): writing it would
+    change something outside the work dir. A WorkdirBusy, so callers refusing a busy work dir
+    refuse this one too."""
+
+
+# What a run appends to or writes inside (its own files); config.json and the fingerprint are
+# written atomically (a link there is replaced, its target never written), so they are not here.
+_APPENDED = (LOCK_NAME, METRICS_NAME)
+_FOLDERS = ("checkpoints", "best", "tb")
+
+
+def refuse_linked_run_files(workdir: str | Path) -> None:
+    """Raises LinkedRunFile naming every file or folder of the run in `workdir` that is a
+    symbolic link (or, for the lock and metrics, not a regular file), before anything is written."""
+    workdir = Path(workdir)
+    bad = []
+    for name in _APPENDED:
+        p = workdir / name
+        if p.is_symlink() or (p.exists() and not p.is_file()):
+            bad.append(p)
+    for name in _FOLDERS:
+        d = workdir / name
+        if d.is_symlink():
+            bad.append(d)
+        elif d.is_dir():
+            bad += sorted(p for p in d.iterdir() if p.is_symlink())
+    if bad:
+        raise LinkedRunFile(
+            f"{', '.join(map(str, bad))}: {'is' if len(bad) == 1 else 'are'} a symbolic link or "
+            f"not a regular file; a run writes only its own files (a `cp -rs` copy shares them "
+            f"with the original run): replace {'it' if len(bad) == 1 else 'them'} by a copy "
+            f"(`cp -r`) or train in a new work dir (nothing was changed)")
+
+
+def _open_own(path: Path, flags: int) -> int:
+    """os.open that never follows a link and refuses anything but a regular file with one name
+    (a hard link to another file is not this run's file either)."""
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+    except OSError as e:
+        if e.errno in (errno.ELOOP, errno.EISDIR, errno.ENXIO):
+            raise LinkedRunFile(f"{path}: a symbolic link or not a regular file: a run writes "
+                                f"only its own files; remove it or train in a new work dir") from None
+        raise
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+        os.close(fd)
+        what = "not a regular file" if not stat.S_ISREG(st.st_mode) else \
+            f"a file with {st.st_nlink} names (a hard link)"
+        raise LinkedRunFile(f"{path}: {what}: a run writes only its own files; remove it or "
+                            f"train in a new work dir")
+    return fd
+
+
 # --------------------------------------------------------------------------------------- lock
 class WorkdirLock:
     """An exclusive `flock` on workdir/train.lock, released by the kernel when the holder dies,
@@ -42,7 +104,8 @@ class WorkdirLock:
         self._fd: int | None = None
 
     def acquire(self) -> "WorkdirLock":
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        # never through a link: truncating a planted link would empty the file it points to
+        fd = _open_own(self.path, os.O_RDWR | os.O_CREAT)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -122,7 +185,7 @@ class MetricsLog:
 
     def __init__(self, workdir: str | Path):
         self.path = Path(workdir) / METRICS_NAME
-        self._f = self.path.open("a")
+        self._f = os.fdopen(_open_own(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT), "a")
         self._tb = None
         try:  # optional
             from tensorboardX import SummaryWriter
