@@ -61,11 +61,15 @@ def test_linear_equals_nnx_linear_forward_and_gradients(dtype):
     def loss(module, x):
         return jnp.sum(module(x).astype(jnp.float32) * g)
 
-    # float64 NumPy reference of loss and gradients
-    k, b = _np64(ref.kernel[...]), _np64(ref.bias[...])
-    x64, g64 = _np64(x).reshape(-1, 24), _np64(g).reshape(-1, 40)
+    # float64 NumPy reference of loss and gradients, on the values the layer really multiplies:
+    # in bf16 its inputs, weights and the cotangent of its bf16 output are rounded to bf16 first,
+    # so what is left is the rounding of one result to bf16 (<= 2^-9 relative; 2^-7 allowed) and
+    # f32 accumulation
+    rnd = (lambda a: _np64(jnp.asarray(a, jnp.bfloat16))) if dtype == "bfloat16" else _np64
+    k, b = rnd(ref.kernel[...]), rnd(ref.bias[...])
+    x64, g64 = rnd(x).reshape(-1, 24), rnd(g).reshape(-1, 40)
     want = {"y": x64 @ k + b, "dx": g64 @ k.T, "dk": x64.T @ g64, "db": g64.sum(0)}
-    tol = dict(rtol=1e-5, atol=1e-4) if dtype == "float32" else dict(rtol=0.02, atol=0.6)
+    tol = dict(rtol=1e-5, atol=1e-4) if dtype == "float32" else dict(rtol=2 ** -7, atol=1e-5)
     for m in (ours, ref):
         y = m(x)
         assert y.dtype == jnp.dtype(dtype)
@@ -74,7 +78,11 @@ def test_linear_equals_nnx_linear_forward_and_gradients(dtype):
         assert gm["kernel"][...].dtype == jnp.float32 and gx.dtype == jnp.float32
         np.testing.assert_allclose(_np64(gx).reshape(-1, 24), want["dx"], **tol)
         np.testing.assert_allclose(_np64(gm["kernel"][...]), want["dk"], **tol)
-        np.testing.assert_allclose(_np64(gm["bias"][...]), want["db"], **tol)
+        if dtype == "float32":
+            np.testing.assert_allclose(_np64(gm["bias"][...]), want["db"], **tol)
+        else:  # a sum of 64 bf16 cotangents, reduced in bf16: the pairwise-summation bound
+            bound = np.ceil(np.log2(len(g64))) * 2 ** -8 * np.abs(g64).sum(0)
+            assert np.all(np.abs(_np64(gm["bias"][...]) - want["db"]) <= bound)
     if dtype == "float32":  # and ours equals nnx.Linear to float rounding
         np.testing.assert_allclose(np.asarray(ours(x)), np.asarray(ref(x)), rtol=1e-6, atol=1e-5)
 
