@@ -1,6 +1,7 @@
 """A work dir records the fingerprint of its store (issue 19, unsafe 3): a resume on a store
 whose frames or sequence table changed is refused naming what changed, unless accepted; a mean
 pose that differs is one line; an old work dir without a fingerprint resumes and gets one."""
+import dataclasses
 import json
 import shutil
 
@@ -72,6 +73,26 @@ def test_a_resume_on_a_changed_store_is_refused_unless_accepted(store_path, tmp_
     _reverse_frames(copy, "train")
     with pytest.raises(CheckpointError, match=r"split 'train' \(its frames\) changed"):
         train_and_evaluate(tiny_cfg(str(copy), "train.steps=8", *RUN), wd, progress=False)
+
+
+def test_accepting_a_changed_train_split_keeps_the_runs_mean_pose(store_path, tmp_path,  # noqa: F811
+                                                                  shared_trainer):  # noqa: F811
+    copy, wd = tmp_path / "store", tmp_path / "run"
+    shutil.copytree(store_path, copy)
+    cfg = tiny_cfg(str(copy), "train.steps=4", "model.init_from='mean'", *RUN)
+    first = train_and_evaluate(cfg, wd, progress=False)
+    seqs = json.loads((copy / "sequences.json").read_text())
+    s = next(q for q in seqs if q["split"] == "train")
+    rot = np.load(copy / "rotations.npy", mmap_mode="r+")
+    rot[s["start"]:s["start"] + s["length"]] = rot[s["start"]]  # other frames: another mean pose
+    rot.flush()
+    del rot
+    more = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=6))
+    with pytest.raises(CheckpointError, match="split 'train'"):
+        train_and_evaluate(more, wd, progress=False)
+    res = train_and_evaluate(more, wd, progress=False, accept_store_change=True)
+    assert res["steps"] == 6
+    assert res["model_config"].mean_pose == first["model_config"].mean_pose
 
 
 def test_an_old_work_dir_without_a_fingerprint_resumes_and_gets_one(store_path, tmp_path,  # noqa: F811

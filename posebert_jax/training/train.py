@@ -110,6 +110,17 @@ def open_store(cfg: Config) -> MotionStore:
     return MotionStore.open(cfg.data.store)
 
 
+def _keep_the_runs_mean_pose(cfg: Config, workdir: Path) -> Config:
+    """Resuming knowingly on a changed store continues the same model: its mean pose (a model
+    constant derived from the store it started on) is the saved run's, not the new store's."""
+    saved = workdir / "config.json"
+    if cfg.model.mean_pose is not None or not saved.is_file():
+        return cfg
+    from posebert_jax.config.loading import load_config
+    mean = load_config(str(saved)).model.mean_pose
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, mean_pose=mean))
+
+
 def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore | None = None,
                        progress: bool = True, accept_store_change: bool = False) -> dict:
     """Trains `cfg` in `workdir`, resuming from its newest intact checkpoint when there is one.
@@ -126,6 +137,8 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
     """
     workdir = Path(workdir)
     store = open_store(cfg) if store is None else store
+    if accept_store_change:
+        cfg = _keep_the_runs_mean_pose(cfg, workdir)
     model_cfg = resolve_model_config(cfg, store)
     cfg = dataclasses.replace(cfg, model=model_cfg)
     trainer = Trainer(cfg, model_cfg, store.skeleton)
