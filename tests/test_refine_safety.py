@@ -26,6 +26,7 @@ def moved_run(tmp_path_factory):
     wd = root / "run"
     train_and_evaluate(cfg, wd, progress=False)
     os.rename(store, root / "elsewhere")
+    (wd / "skeleton.json").unlink()  # a run from before runs saved their skeleton
     return wd
 
 

@@ -39,7 +39,7 @@ def _study(tmp_path, body="def get_sweep():\n    return [{'model.depth': 1}, {'m
 @pytest.fixture
 def fake_worker(monkeypatch):
     monkeypatch.setattr(runner, "point_command",
-                        lambda config, workdir, point, overrides:
+                        lambda config, workdir, point, overrides, **kw:
                         [sys.executable, "-c", FAKE_WORKER, str(workdir)])
 
 
