@@ -226,7 +226,8 @@ def test_twin_collate_batches_what_our_batch_function_gives():
     """Per-window items collated by the torch side equal our batch function on those windows
     with the same generators (the draws are the pipeline's own)."""
     from posebert_jax.bench.inputs import synthetic_store
-    from posebert_jax.bench.loop import TwinCollate, TwinWindows, train_batch_fn
+    from posebert_jax.bench.loop import TwinCollate, TwinWindows
+    from posebert_jax.data.pipeline import train_batch_fn
     from posebert_jax.bench.step import bench_config
     from posebert_jax.data.store import MotionStore
     import tempfile

@@ -20,32 +20,9 @@ import time
 import numpy as np
 
 from posebert_jax.bench.step import bench_config
+from posebert_jax.data.pipeline import train_batch_fn
 
 __all__ = ["TwinWindows", "TwinCollate", "loop_case", "format_loop_table"]
-
-
-def train_batch_fn(cfg, store):
-    """(TrainBatch, number of windows): the callable(window indices, rng) -> batch that
-    `make_train_dataset(cfg, store)` maps over grain's batches of shuffled window indices."""
-    import math
-
-    from posebert_jax.data import pipeline as pl
-    data_cfg, aug_cfg, window = cfg.data, cfg.augment, cfg.data.window
-    up = pl._up_axis(store, aug_cfg)
-    context = int(math.ceil(aug_cfg.max_speed * data_cfg.frame_step * (window - 1))) + 1
-    src = pl.WindowSource(store, data_cfg.train_split, window, stride=data_cfg.stride,
-                          pad_short=data_cfg.pad_short, context=context, clips=data_cfg.clips,
-                          exclude_clips=data_cfg.exclude_clips)
-    mirror = pl._mirror_spec(store, aug_cfg, up)
-    sk = store.skeleton
-    draws = pl.WindowDraws(src, aug_cfg, cfg.mask, num_joints=sk.num_joints,
-                           camera=data_cfg.use_camera, can_mirror=mirror is not None,
-                           frame_step=data_cfg.frame_step)
-    enc = pl.InputEncoder(data_cfg.representation, sk, focal=data_cfg.focal,
-                          image_size=data_cfg.image_size)
-    bt = pl.BatchTransform(enc, cfg.mask, up_axis=up, mirror_spec=mirror,
-                           camera=data_cfg.use_camera, aug_cfg=aug_cfg)
-    return pl.TrainBatch(draws, bt), len(src)
 
 
 class TwinWindows:

@@ -432,6 +432,35 @@ def _warn_if_all_padded(store, src: WindowSource, split) -> None:
                     int(lengths.max()), src.window, 100 * pad)
 
 
+def _train_batch(cfg: Config, store, split, aug_cfg: AugmentConfig,
+                 sequence_filter=None) -> tuple[TrainBatch, WindowSource]:
+    data_cfg, window = cfg.data, cfg.data.window
+    up = _up_axis(store, aug_cfg)
+    camera = data_cfg.use_camera
+    context = int(math.ceil(aug_cfg.max_speed * data_cfg.frame_step * (window - 1))) + 1
+    src = WindowSource(store, split, window, stride=data_cfg.stride, pad_short=data_cfg.pad_short,
+                       context=context, clips=data_cfg.clips, exclude_clips=data_cfg.exclude_clips,
+                       sequence_filter=sequence_filter)
+    sk = store.skeleton
+    mirror_spec = _mirror_spec(store, aug_cfg, up)
+    draws = WindowDraws(src, aug_cfg, cfg.mask, num_joints=sk.num_joints, camera=camera,
+                        can_mirror=mirror_spec is not None, frame_step=data_cfg.frame_step)
+    enc = InputEncoder(data_cfg.representation, sk, focal=data_cfg.focal,
+                       image_size=data_cfg.image_size)
+    bt = BatchTransform(enc, cfg.mask, up_axis=up, mirror_spec=mirror_spec, camera=camera,
+                        aug_cfg=aug_cfg)
+    return TrainBatch(draws, bt), src
+
+
+def train_batch_fn(cfg: Config, store, split=None) -> tuple[TrainBatch, int]:
+    """(TrainBatch, number of windows): the callable (window indices, rng) -> batch that
+    `make_train_dataset(cfg, store, split)` maps over grain's batches of shuffled window indices
+    (for feeding another framework the very same batches, e.g. a torch DataLoader)."""
+    split = cfg.data.train_split if split is None else split
+    fn, src = _train_batch(cfg, _open_store(store), split, cfg.augment)
+    return fn, len(src)
+
+
 def make_train_dataset(cfg: Config, store, split: str | Sequence[str] | None = None, *,
                        batch_size: int | None = None, seed: int | None = None,
                        augment: bool = True, num_workers: int | None = None,
@@ -457,7 +486,7 @@ def make_train_dataset(cfg: Config, store, split: str | Sequence[str] | None = N
     """
     import grain
 
-    data_cfg, mask_cfg, window = cfg.data, cfg.mask, cfg.data.window
+    data_cfg = cfg.data
     aug_cfg = cfg.augment if augment else no_augmentation(cfg.augment)
     split = data_cfg.train_split if split is None else split
     batch_size = cfg.train.batch_size if batch_size is None else batch_size
@@ -466,24 +495,11 @@ def make_train_dataset(cfg: Config, store, split: str | Sequence[str] | None = N
     store = _open_store(store)
     if batch_size < 1:
         raise ValueError(f"make_train_dataset: batch_size must be >= 1, got {batch_size}")
-    up = _up_axis(store, aug_cfg)
-    camera = data_cfg.use_camera
-    context = int(math.ceil(aug_cfg.max_speed * data_cfg.frame_step * (window - 1))) + 1
-    src = WindowSource(store, split, window, stride=data_cfg.stride, pad_short=data_cfg.pad_short,
-                       context=context, clips=data_cfg.clips, exclude_clips=data_cfg.exclude_clips,
-                       sequence_filter=sequence_filter)
+    batch_fn, src = _train_batch(cfg, store, split, aug_cfg, sequence_filter)
     _warn_if_all_padded(store, src, split)
-    sk = store.skeleton
-    mirror_spec = _mirror_spec(store, aug_cfg, up)
-    draws = WindowDraws(src, aug_cfg, mask_cfg, num_joints=sk.num_joints, camera=camera,
-                        can_mirror=mirror_spec is not None, frame_step=data_cfg.frame_step)
-    enc = InputEncoder(data_cfg.representation, sk, focal=data_cfg.focal,
-                       image_size=data_cfg.image_size)
-    bt = BatchTransform(enc, mask_cfg, up_axis=up, mirror_spec=mirror_spec, camera=camera,
-                        aug_cfg=aug_cfg)
     # grain orders window indices; each batch's draws come from grain's per-batch generator
     ds = (grain.MapDataset.range(len(src)).seed(int(seed)).shuffle().repeat()
-          .batch(int(batch_size), drop_remainder=True).random_map(TrainBatch(draws, bt)))
+          .batch(int(batch_size), drop_remainder=True).random_map(batch_fn))
     if not 0 <= shard_index < shard_count:
         raise ValueError(f"make_train_dataset: shard {shard_index} of {shard_count} does not exist")
     if shard_count > 1:  # lazy: a process computes only its own batches
