@@ -310,6 +310,11 @@ class DataConfig:
     read_threads: int = 2                 # grain threads computing batches in each process
                                           # (0: in the calling thread, no background work)
     prefetch_batches: int = 4             # batches buffered ahead (per process; 0 = none)
+    feed: Literal["auto", "device", "host"] = "auto"  # where the training batch is computed:
+                                          # "device" = inside the jitted step from the store on
+                                          # the device (the host sends window indices only),
+                                          # "host" = the grain pipeline; "auto" = device for
+                                          # rotation inputs without camera and a store that fits
 
     def __post_init__(self):
         check_types(self)

@@ -62,7 +62,8 @@ from posebert_jax.config.sections import AXES, AugmentConfig, DEFAULT_FOCAL, DEF
 from posebert_jax.config.sections import Config, MaskConfig
 
 __all__ = [ "WindowSource", "WindowDraws", "TrainBatch", "BatchTransform", "InputEncoder",
-           "make_train_dataset", "input_dim", "no_augmentation",
+           "make_train_dataset", "make_window_stream", "window_source", "up_axis_and_mirror",
+           "WindowPositions", "input_dim", "no_augmentation",
            "window_starts", "mean_pose_from_store", "BATCH_KEYS", "REPRESENTATIONS"]
 
 log = logging.getLogger(__name__)
@@ -432,17 +433,30 @@ def _warn_if_all_padded(store, src: WindowSource, split) -> None:
                     int(lengths.max()), src.window, 100 * pad)
 
 
+def window_source(cfg: Config, store, split, aug_cfg: AugmentConfig,
+                  sequence_filter=None) -> WindowSource:
+    """The training windows of `cfg` on `split`, with spans long enough for the fastest
+    time-warp (the one construction of both feeds: this pipeline and `training.device_batches`)."""
+    data_cfg, window = cfg.data, cfg.data.window
+    context = int(math.ceil(aug_cfg.max_speed * data_cfg.frame_step * (window - 1))) + 1
+    return WindowSource(store, split, window, stride=data_cfg.stride,
+                        pad_short=data_cfg.pad_short, context=context, clips=data_cfg.clips,
+                        exclude_clips=data_cfg.exclude_clips, sequence_filter=sequence_filter)
+
+
+def up_axis_and_mirror(store, aug_cfg: AugmentConfig) -> tuple[str, MirrorSpec | None]:
+    """The store's vertical axis and its mirror spec (None: mirroring off or impossible)."""
+    up = _up_axis(store, aug_cfg)
+    return up, _mirror_spec(store, aug_cfg, up)
+
+
 def _train_batch(cfg: Config, store, split, aug_cfg: AugmentConfig,
                  sequence_filter=None) -> tuple[TrainBatch, WindowSource]:
-    data_cfg, window = cfg.data, cfg.data.window
-    up = _up_axis(store, aug_cfg)
+    data_cfg = cfg.data
     camera = data_cfg.use_camera
-    context = int(math.ceil(aug_cfg.max_speed * data_cfg.frame_step * (window - 1))) + 1
-    src = WindowSource(store, split, window, stride=data_cfg.stride, pad_short=data_cfg.pad_short,
-                       context=context, clips=data_cfg.clips, exclude_clips=data_cfg.exclude_clips,
-                       sequence_filter=sequence_filter)
+    src = window_source(cfg, store, split, aug_cfg, sequence_filter)
     sk = store.skeleton
-    mirror_spec = _mirror_spec(store, aug_cfg, up)
+    up, mirror_spec = up_axis_and_mirror(store, aug_cfg)
     draws = WindowDraws(src, aug_cfg, cfg.mask, num_joints=sk.num_joints, camera=camera,
                         can_mirror=mirror_spec is not None, frame_step=data_cfg.frame_step)
     enc = InputEncoder(data_cfg.representation, sk, focal=data_cfg.focal,
@@ -459,6 +473,43 @@ def train_batch_fn(cfg: Config, store, split=None) -> tuple[TrainBatch, int]:
     split = cfg.data.train_split if split is None else split
     fn, src = _train_batch(cfg, _open_store(store), split, cfg.augment)
     return fn, len(src)
+
+
+class WindowPositions:
+    """grain map with index: a batch of window indices -> {"window" (B,) int32, "position" (B,)
+    uint32}, position = the window's place in the stream (batch index * B + row): what the
+    device feed keys every window's draws by, so they do not depend on the shards."""
+
+    def __init__(self, batch_size: int):
+        self.batch_size = int(batch_size)
+
+    def __call__(self, index: int, windows) -> dict:
+        pos = int(index) * self.batch_size + np.arange(self.batch_size, dtype=np.int64)
+        return {"window": np.asarray(windows, np.int32),
+                "position": (pos % (1 << 32)).astype(np.uint32)}
+
+
+def make_window_stream(cfg: Config, source: WindowSource, *, batch_size: int | None = None,
+                       seed: int | None = None, shard_index: int = 0, shard_count: int = 1):
+    """The infinite stream of shuffled window-index batches of `make_train_dataset` (the same
+    windows in the same order for the same seed and batch size), without computing the batches:
+    for `training.device_batches`, which builds them inside the jitted step. A grain IterDataset
+    whose iterator state goes into the checkpoints; read in the calling thread (an index batch
+    costs microseconds: a prefetch thread would cost more than it saves)."""
+    import grain
+
+    batch_size = cfg.train.batch_size if batch_size is None else batch_size
+    seed = cfg.train.seed if seed is None else seed
+    if batch_size < 1:
+        raise ValueError(f"make_window_stream: batch_size must be >= 1, got {batch_size}")
+    if not 0 <= shard_index < shard_count:
+        raise ValueError(f"make_window_stream: shard {shard_index} of {shard_count} does not exist")
+    ds = (grain.MapDataset.range(len(source)).seed(int(seed)).shuffle().repeat()
+          .batch(int(batch_size), drop_remainder=True)
+          .map_with_index(WindowPositions(batch_size)))
+    if shard_count > 1:
+        ds = ds[shard_index::shard_count]
+    return ds.to_iter_dataset(grain.ReadOptions(num_threads=0, prefetch_buffer_size=0))
 
 
 def make_train_dataset(cfg: Config, store, split: str | Sequence[str] | None = None, *,

@@ -30,7 +30,7 @@ from posebert_jax.data.fingerprint import store_fingerprint
 from posebert_jax.data.store import MotionStore
 from posebert_jax.maths.kinematics import positions_root_at_origin
 from posebert_jax.models.build import build_model
-from posebert_jax.training import parallel
+from posebert_jax.training import device_batches, parallel
 from posebert_jax.training.checkpoint import CheckpointError, RunCheckpointer
 from posebert_jax.training.loop import RunBook, run_loop
 from posebert_jax.training.precision import resolve_precision
@@ -63,8 +63,11 @@ class Trainer:
         joints = (partial(positions_root_at_origin, skeleton=skeleton) if skeleton is not None
                   else None)
         self.loss = LossSettings.from_config(cfg, joints)
-        self.train_step = jax.jit(partial(train_step, self.graphdef, self.tx, self.loss,
-                                          base_key=self.base_key), donate_argnums=(0, 1))
+        # the pure step with everything static bound: jitted alone here, or fused with the
+        # batch maths by `device_batches.fused_step`
+        self.step_fn = partial(train_step, self.graphdef, self.tx, self.loss,
+                               base_key=self.base_key)
+        self.train_step = jax.jit(self.step_fn, donate_argnums=(0, 1))
         self.eval_step = jax.jit(partial(eval_step, self.graphdef, self.loss))
         self.predict = jax.jit(partial(predict, self.graphdef))
 
@@ -143,7 +146,15 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
     cfg = dataclasses.replace(cfg, model=model_cfg)
     trainer = Trainer(cfg, model_cfg, store.skeleton)
     dp = parallel.setup(cfg.train.devices, cfg.train.batch_size)  # batch split over the devices
-    ds = data_lib.make_train_dataset(cfg, store, **dp.stream_kwargs())
+    feed = device_batches.DeviceFeed.for_config(cfg, store)
+    if feed is None:  # the host pipeline computes every batch
+        ds = data_lib.make_train_dataset(cfg, store, **dp.stream_kwargs())
+        step_fn = trainer.train_step
+    else:  # the host sends window indices; the batch is built inside the jitted step
+        ds = feed.stream(**dp.stream_kwargs())
+        step_fn = device_batches.bind(device_batches.fused_step(trainer.step_fn, feed),
+                                      dp.replicate(feed.device_arrays()),
+                                      feed.data_key(cfg.train.seed))
     val_batches = [dp.put_batch(b, same_on_every_process=True)
                    for b in (make_val_batches(cfg, store) if cfg.train.eval_every else [])]
     fingerprint = store_fingerprint(store)
@@ -157,9 +168,10 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
         state = book.open()
         params, opt_state = dp.replicate((state.params, state.opt_state))  # on every device
         params, opt_state, seconds, start_step = run_loop(
-            [book], params, opt_state, trainer.train_step,
+            [book], params, opt_state, step_fn,
             lambda: dp.put_batch(next(data_iter)),  # this process's rows, sharded over devices
-            member=None, record=dp.describe(), stop_on_nonfinite=False, progress=progress,
+            member=None, record=dict(dp.describe(), **device_batches.describe(feed)),
+            stop_on_nonfinite=False, progress=progress,
             desc="train", show_losses=True)
         best_params = params
         if cfg.ckpt.keep_best and book.loop.best_step is not None:
