@@ -199,10 +199,10 @@ def store_path(tmp_path_factory):
 def test_four_devices_match_one_and_their_checkpoints_resume_on_one(store_path, tmp_path):
     """Same seed, same global batch of 8, 6 steps: 1 process x 4 devices gives this 1-device
     process's parameters within float tolerance; 2 processes x 2 devices (subprocesses) train
-    replicated parameters (each process draws its half batch's perturbations itself: the same
-    distributions, not the same values as one process); every run's step-3 checkpoint, resumed
-    here on 1 device, reaches that run's step-6 parameters; a batch of 6 on 4 devices is refused
-    before the work dir is created."""
+    the same parameters too (the device feed keys each window's draws by its place in the stream,
+    so a process holding half a batch draws exactly the one-process values); every run's step-3
+    checkpoint, resumed here on 1 device, reaches that run's step-6 parameters; a batch of 6 on
+    4 devices is refused before the work dir is created."""
     port = _free_port()
     children = [_spawn(store_path, tmp_path, "four", 4),
                 *[_spawn(store_path, tmp_path, "multi", 2, rank, port) for rank in (0, 1)]]
@@ -221,14 +221,15 @@ def test_four_devices_match_one_and_their_checkpoints_resume_on_one(store_path, 
     four, multi = _params(tmp_path / "four.npz"), _params(tmp_path / "multi.npz")
     for a, b, c in zip(p1, four, multi):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
-        assert np.all(np.isfinite(c)) and c.shape == a.shape
+        np.testing.assert_allclose(c, a, rtol=1e-4, atol=1e-5)
     reports = [json.loads((tmp_path / f).read_text()) for f in ("four.json", "multi0.json",
                                                                  "multi1.json")]
     assert all(r["replicated"] for r in reports)
     assert "train.batch_size=6 is not divisible by the 4 devices" in reports[0]["error"]
     assert not reports[0]["bad_workdir_created"]
-    assert _run_records(tmp_path / "four") == [{"step": 0, "kind": "run", **_describe(4, 8)}]
-    assert _run_records(tmp_path / "multi") == [{"step": 0, "kind": "run", **_describe(4, 8, 2)}]
+    for name, want in (("four", _describe(4, 8)), ("multi", _describe(4, 8, 2))):
+        (rec,) = _run_records(tmp_path / name)
+        assert {k: rec[k] for k in want} == want and rec["step"] == 0 and rec["feed"] == "device"
     assert _run_records(tmp_path / "one")[0]["num_devices"] == 1
 
     for name, ref in (("four", four), ("multi", multi)):  # resume step 3 on this 1-device process
@@ -237,11 +238,8 @@ def test_four_devices_match_one_and_their_checkpoints_resume_on_one(store_path, 
         shutil.rmtree(resumed / "checkpoints" / str(STEPS))
         res = train_and_evaluate(tiny_cfg(store_path), resumed, progress=False)
         assert res["steps"] == STEPS
-        for a, b, c in zip(_leaves(res["last_params"]), ref, p1):
-            if name == "four":  # one process throughout: the very stream of the 1-device run
-                np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
-                np.testing.assert_allclose(a, c, rtol=1e-4, atol=1e-5)
-            else:  # the resumed steps draw one process's perturbations, not two processes'
-                assert np.all(np.isfinite(a)) and a.shape == b.shape
+        for a, b, c in zip(_leaves(res["last_params"]), ref, p1):  # the 1-device stream
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(a, c, rtol=1e-4, atol=1e-5)
         assert [(r["step"], r["num_devices"]) for r in _run_records(resumed)] == \
             [(0, 4), (STEPS // 2, 1)]

@@ -31,8 +31,9 @@ from posebert_jax.data import pipeline as data_lib
 from posebert_jax.training import device_draws as dd
 from posebert_jax.training import row_maths as rm
 
-__all__ = ["DeviceFeed", "feed_kind", "DEVICE_STORE_MAX_BYTES", "fused_step", "bind", "describe"]
+__all__ = ["DeviceFeed", "STORE_ARRAYS", "feed_kind", "DEVICE_STORE_MAX_BYTES", "fused_step", "bind", "describe"]
 
+STORE_ARRAYS = ("rot6d", "root")  # the store's frames; the other arrays index its windows
 DEVICE_STORE_MAX_BYTES = 2 << 30  # "auto" keeps larger stores on the host
 _HIGHEST = jax.lax.Precision.HIGHEST  # 3x3 products exact in f32 on every backend (no TF32)
 
@@ -90,6 +91,13 @@ class DeviceFeed:
         """The device feed of `cfg` (`DataConfig.feed`), or None when it trains on the host."""
         store = data_lib._open_store(store)
         return cls(cfg, store, split, **kw) if feed_kind(cfg, store) == "device" else None
+
+    def draw_signature(self) -> tuple:
+        """Equal for two feeds whose batch functions are the same program (the same draws and
+        maths; their windows may differ): what lets a vmapped sweep build its members' batches
+        with one vmapped function."""
+        return (self.T, self.J, self.frame_step, self.aug, self.mask_cfg, self.up,
+                self.can_mirror, self.root_offset.tobytes())
 
     def device_arrays(self) -> dict:
         """`arrays` as device arrays (one transfer of the store; keep the result)."""

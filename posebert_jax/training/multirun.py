@@ -83,7 +83,7 @@ def _scaled(tx: optax.GradientTransformation, scale) -> optax.GradientTransforma
     return optax.GradientTransformation(tx.init, update)
 
 
-def make_vmapped_step(trainer, width: int | None = None):
+def make_vmapped_step(trainer, width: int | None = None, feeds: list | None = None):
     """jit(vmap(train_step)): (params[K], opt_state[K], batch[K], step, keys[K], hp[K]) ->
     (params[K], opt_state[K], metrics[K]) for members sharing `trainer`'s graph, optimizer and
     loss; hp = {"lr_scale", "masked_weight", "translation_weight"} (K,) float32 arrays
@@ -91,7 +91,10 @@ def make_vmapped_step(trainer, width: int | None = None):
 
     width: members per vmapped chain (None = all K in one vmap). With width < K the program holds
     ceil(K / width) independent vmapped chains, which XLA:CPU's thunk executor may run side by
-    side on several cores (`python -m posebert_jax.bench.multirun` times them); same maths."""
+    side on several cores (`python -m posebert_jax.bench.multirun` times them); same maths.
+    feeds: the members' `device_batches.DeviceFeed`s: the program then takes (params, opt_state,
+    store, tables[K], windows[K], step, data_keys[K], keys, hp) and builds each member's batch
+    itself (`_fed`)."""
     graphdef, tx, loss = trainer.graphdef, trainer.tx, trainer.loss
 
     def member(params, opt_state, batch, step, key, hp):
@@ -101,8 +104,15 @@ def make_vmapped_step(trainer, width: int | None = None):
                           batch, step, key)
 
     vm = jax.vmap(member, in_axes=(0, 0, 0, None, 0, 0))
+    if feeds is not None:
+        return _fed(vm if width is None else _chains(vm, width), feeds)
     if width is None:
         return jax.jit(vm, donate_argnums=(0, 1))
+    return jax.jit(_chains(vm, width), donate_argnums=(0, 1))
+
+
+def _chains(vm, width: int):
+    """vm over ceil(K / width) groups of members, side by side in one program."""
     if width < 1:
         raise MultiRunError(f"width must be >= 1, got {width}")
 
@@ -115,7 +125,36 @@ def make_vmapped_step(trainer, width: int | None = None):
                            part(hp)))
         return jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs)
 
-    return jax.jit(chains, donate_argnums=(0, 1))
+    return chains
+
+
+def _padded_tables(feed, n: int) -> dict:
+    """A feed's window tables padded to n windows (members with another stride have another
+    count; the padding is never indexed: each member draws from its own windows)."""
+    from posebert_jax.training.device_batches import STORE_ARRAYS
+    return {k: np.pad(v, (0, n - len(v)), mode="edge") for k, v in feed.arrays.items()
+            if k not in STORE_ARRAYS}
+
+
+def _fed(steps, feeds: list):
+    """jit of (params[K], opt_state[K], store, tables[K], windows[K], step, data_keys[K],
+    keys[K], hp[K]) -> steps(params, opt_state, batch[K], step, keys, hp), every member's batch
+    built in the program from its own window stream (`device_batches`): one vmapped batch
+    function when the members draw alike, else one per member."""
+    alike = len({f.draw_signature() for f in feeds}) == 1
+
+    def run(params, opt_state, store, tables, windows, step, data_keys, keys, hp):
+        if alike:
+            batch = jax.vmap(lambda t, w, k: feeds[0].batch(dict(store, **t), w, k))(
+                tables, windows, data_keys)
+        else:
+            parts = [f.batch(dict(store, **jax.tree.map(lambda x: x[i], tables)),
+                             jax.tree.map(lambda x: x[i], windows), data_keys[i])
+                     for i, f in enumerate(feeds)]
+            batch = jax.tree.map(lambda *xs: jnp.stack(xs), *parts)
+        return steps(params, opt_state, batch, step, keys, hp)
+
+    return jax.jit(run, donate_argnums=(0, 1))
 
 
 def stack(trees: list) -> Any:
@@ -153,6 +192,8 @@ def train_vmapped(cfgs: list[Config], workdirs: list[str | Path], *, store=None,
     from posebert_jax.data import pipeline as data_lib
     from posebert_jax.data.derived import resolve_model_config
     from posebert_jax.data.fingerprint import store_fingerprint
+    from posebert_jax.training.device_batches import STORE_ARRAYS, DeviceFeed
+    from posebert_jax.training.device_batches import describe as describe_feed
     from posebert_jax.training.loop import RunBook, run_loop
     from posebert_jax.training.train import Trainer, make_val_batches, open_store
     from posebert_jax.training.workdir import WorkdirLock, refuse_linked_run_files
@@ -168,10 +209,13 @@ def train_vmapped(cfgs: list[Config], workdirs: list[str | Path], *, store=None,
     fingerprint = store_fingerprint(store)
     books, states = [], []
     with ExitStack() as locks:
-        for cfg, wd in zip(cfgs, workdirs):
+        feeds = [DeviceFeed.for_config(cfg, store) for cfg in cfgs]
+        if any(f is None for f in feeds):
+            feeds = None  # every member on the host pipeline
+        for i, (cfg, wd) in enumerate(zip(cfgs, workdirs)):
             wd = Path(wd)
             trainer = Trainer(cfg, model_cfg, store.skeleton)
-            ds = data_lib.make_train_dataset(cfg, store)
+            ds = data_lib.make_train_dataset(cfg, store) if feeds is None else feeds[i].stream()
             val = make_val_batches(cfg, store) if cfg.train.eval_every else []
             wd.mkdir(parents=True, exist_ok=True)
             refuse_linked_run_files(wd)
@@ -183,13 +227,25 @@ def train_vmapped(cfgs: list[Config], workdirs: list[str | Path], *, store=None,
         if len(steps0) != 1:
             raise MultiRunError(f"members are at different steps {sorted(steps0)}: train them alone")
         K = len(books)
-        vstep = make_vmapped_step(books[0].trainer)
+        vstep = make_vmapped_step(books[0].trainer, feeds=feeds)
         keys = jnp.stack([b.trainer.base_key for b in books])
         hp = member_hparams(cfgs)
+        if feeds is None:
+            def step_fn(params, opt_state, batch, step):
+                return vstep(params, opt_state, batch, step, keys, hp)
+        else:  # the store once on the device, each member's window tables and data key
+            store_dev = jax.device_put({k: feeds[0].arrays[k] for k in STORE_ARRAYS})
+            tables = stack([jax.device_put(_padded_tables(f, max(map(len, feeds))))
+                            for f in feeds])
+            data_keys = jnp.stack([f.data_key(c.train.seed) for f, c in zip(feeds, cfgs)])
+
+            def step_fn(params, opt_state, windows, step):
+                return vstep(params, opt_state, store_dev, tables, windows, step, data_keys,
+                             keys, hp)
         _, _, seconds, start_step = run_loop(
             books, stack([s.params for s in states]), stack([s.opt_state for s in states]),
-            lambda params, opt_state, batch, step: vstep(params, opt_state, batch, step, keys, hp),
-            lambda: stack_host_batches([next(b.data_iter) for b in books]),
-            member=unstack, record={"vmapped_members": K}, stop_on_nonfinite=True,
+            step_fn, lambda: stack_host_batches([next(b.data_iter) for b in books]),
+            member=unstack, record={"vmapped_members": K, **describe_feed(feeds and feeds[0])},
+            stop_on_nonfinite=True,
             progress=progress, desc=f"train x{K}", show_losses=False)
         return [dict(b.result(seconds, start_step), vmapped_members=K) for b in books]
