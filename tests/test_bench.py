@@ -213,8 +213,10 @@ def test_tiny_loop_case_times_both_loops():
     from posebert_jax.bench.loop import format_loop_table, loop_case
     r = loop_case("tiny", 4, 8, steps=2, warmup=1, round_steps=1, torch_workers=1,
                   torch_compile=False, threads=1)
-    for k in ("jax_step", "jax_loop", "torch_step", "torch_loop", "torch_batched_loop"):
+    for k in ("jax_step", "jax_loop", "jax_host_loop", "torch_step", "torch_loop",
+              "torch_batched_loop"):
         assert r[k]["steps_per_s"] > 0 and len(r[k]["ms_iqr"]) == 2, k
+    assert r["jax_feed"] == "device"  # what `train` runs for a rotations config
     assert r["torch_threads"] == torch.get_num_threads() == 1
     assert r["speedup_vs_torch_loop"] == pytest.approx(
         r["jax_loop"]["steps_per_s"] / r["torch_loop"]["steps_per_s"], rel=2e-2)

@@ -48,6 +48,21 @@ def test_member_k_matches_the_lone_run(store_path, tmp_path):
     assert json.loads((tmp_path / "v1" / "config.json").read_text())["optim"]["lr"] == 0.003
 
 
+def test_members_that_draw_alike_share_one_vmapped_batch_function(store_path, tmp_path):
+    """Members differing only in seed and lr build their batches with one vmapped device-feed
+    function (`draw_signature` equal); each still equals its lone run."""
+    cfgs = [_cfg(store_path, ["train.seed=3"]), _cfg(store_path, ["train.seed=4", "optim.lr=0.002"])]
+    from posebert_jax.training.device_batches import DeviceFeed
+    feeds = [DeviceFeed.for_config(c, str(store_path)) for c in cfgs]
+    assert feeds[0].draw_signature() == feeds[1].draw_signature()
+    multirun.train_vmapped(cfgs, [tmp_path / "v0", tmp_path / "v1"], progress=False)
+    for k, cfg in enumerate(cfgs):
+        alone = train_and_evaluate(cfg, tmp_path / f"a{k}", progress=False)
+        _, vp, _ = load_trained(tmp_path / f"v{k}", best=False)
+        for a, b in zip(jax.tree.leaves(alone["last_params"]), jax.tree.leaves(vp)):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=2e-4, atol=2e-6)
+
+
 def test_chained_and_one_vmap_programs_take_the_lone_steps(store_path):
     """make_vmapped_step with all K members in one vmap, and as chains of width 2 (2 + 1 members),
     match each member's lone jitted train step, fed the same batches, for 3 steps."""

@@ -96,7 +96,8 @@ def loop_case(preset: str, B: int, T: int, *, steps: int = 20, warmup: int = 3,
               with_torch: bool = True, torch_compile: bool = True, threads: int | None = None,
               seed: int = 0, store=None) -> dict:
     """One record of the loop table: steps/s (median, IQR over rounds) of our step alone, our
-    loop, the twin's step alone, the twin's loop (DataLoader, `torch_workers` workers) and, with
+    loop as `train` runs it (the device feed where the config takes it, `jax_feed`), our loop on
+    the host pipeline (`jax_host_loop`), the twin's step alone, the twin's loop (DataLoader, `torch_workers` workers) and, with
     `torch_compile`, the twin's loop under torch.compile (or why it could not run); the ratios."""
     import tempfile
 
@@ -106,6 +107,7 @@ def loop_case(preset: str, B: int, T: int, *, steps: int = 20, warmup: int = 3,
     from posebert_jax.data.derived import resolve_model_config
     from posebert_jax.data.pipeline import make_train_dataset
     from posebert_jax.data.store import MotionStore
+    from posebert_jax.training.device_batches import DeviceFeed, bind, fused_step
     from posebert_jax.training.train import Trainer, to_device
     with tempfile.TemporaryDirectory() as tmp:
         cfg = bench_config(preset, T, "fp32")
@@ -133,10 +135,28 @@ def loop_case(preset: str, B: int, T: int, *, steps: int = 20, warmup: int = 3,
             jax_step(to_device(next(it)))
         sync = jax.block_until_ready
         rec["jax_step"] = _summary(_time_rounds(lambda: jax_step(ready), steps, round_steps, sync))
-        rec["jax_loop"] = _summary(_time_rounds(lambda: jax_step(to_device(next(it))), steps,
-                                                round_steps, sync))
+        rec["jax_host_loop"] = _summary(_time_rounds(lambda: jax_step(to_device(next(it))),
+                                                     steps, round_steps, sync))
         if hasattr(it, "close"):
             it.close()
+        feed = DeviceFeed.for_config(cfg, store)
+        rec["jax_feed"] = "device" if feed is not None else "host"
+        if feed is None:  # the loop `train` runs: the host pipeline
+            rec["jax_loop"] = rec["jax_host_loop"]
+        else:  # the loop `train` runs: window indices in, the batch built in the jitted step
+            fused = bind(fused_step(trainer.step_fn, feed), feed.device_arrays(),
+                         feed.data_key(seed))
+            windows = iter(feed.stream(batch_size=B, seed=seed))
+
+            def fed_step():
+                carry["p"], carry["o"], m = fused(carry["p"], carry["o"],
+                                                  to_device(next(windows)),
+                                                  jnp.asarray(carry["i"]))
+                carry["i"] += 1
+                return m
+            for _ in range(warmup):
+                fed_step()
+            rec["jax_loop"] = _summary(_time_rounds(fed_step, steps, round_steps, sync))
         if with_torch:
             rec.update(_torch_side(cfg, mc, store, trainer.init_params, steps=steps, warmup=warmup,
                                    round_steps=round_steps, workers=torch_workers,
@@ -213,13 +233,15 @@ def format_loop_table(records: list[dict]) -> str:
             return r.get(k.replace("_loop", "_skipped"), "-") if k == "torch_compiled_loop" else "-"
         v = r[k]
         return f"{v['steps_per_s']:.1f} ({v['ms_iqr'][0]:.0f}-{v['ms_iqr'][1]:.0f} ms)"
-    lines = ["| preset | size | jax step/s | jax loop/s | loop/step | torch step/s | torch loop/s"
+    lines = ["| preset | size | jax step/s | jax loop/s (feed) | jax loop/s (host pipeline) | loop/step |"
+             " torch step/s | torch loop/s"
              " (per window) | torch loop/s (batched) | torch.compile loop/s (batched) | ours vs"
              " torch loops (window / batched / compiled) | torch threads / workers | jax workers |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in records:
         lines.append(
-            f"| {r['preset']} | {r['size']} | {sps(r, 'jax_step')} | {sps(r, 'jax_loop')} | "
+            f"| {r['preset']} | {r['size']} | {sps(r, 'jax_step')} | {sps(r, 'jax_loop')} "
+            f"({r.get('jax_feed', 'host')}) | {sps(r, 'jax_host_loop')} | "
             f"{r['jax_loop_over_step']} | {sps(r, 'torch_step')} | {sps(r, 'torch_loop')} | "
             f"{sps(r, 'torch_batched_loop')} | {sps(r, 'torch_compiled_loop')} | "
             f"{r.get('speedup_vs_torch_loop', '-')} / {r.get('speedup_vs_torch_batched_loop', '-')}"

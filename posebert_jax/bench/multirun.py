@@ -17,7 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from posebert_jax.training.multirun import make_vmapped_step, member_hparams, stack, stack_host_batches
+from posebert_jax.training.device_batches import DeviceFeed, bind, fused_step
+from posebert_jax.training.multirun import (fed_arrays, make_vmapped_step, member_hparams, stack,
+                                            stack_host_batches)
 
 
 def _flops(compiled) -> float:
@@ -31,8 +33,9 @@ def bench(config: str = "lafan", k: int = 8, steps: int = 20, rounds: int = 3,
           modes: tuple[str, ...] = ("with_data", "compute_only")) -> dict:
     """Throughput of K vmapped runs against K sequential lone runs, measured side by side in this
     process: rounds of (`steps` lone steps, `steps` steps of each K-run program), with the data
-    pipeline as the loops run it (each member draws its own batch: `train.to_device` for the
-    lone run, `stack_host_batches` for the group) and compute only (one fixed batch). Every
+    pipeline as the loops run it (each member its own batches: on the device feed, its window
+    indices and the batch built in the program, where the config takes it; else the host
+    pipeline's batches, `stack_host_batches` for the group) and compute only (one fixed batch). Every
     block is timed in wall seconds and in this process's CPU seconds (on a shared core, CPU time
     is the work done; wall time counts the other processes too).
 
@@ -53,6 +56,13 @@ def bench(config: str = "lafan", k: int = 8, steps: int = 20, rounds: int = 3,
     trainers = [Trainer(c, model_cfg, store.skeleton) for c in cfgs]
     iters = [iter(data_lib.make_train_dataset(c, store, num_workers=0)) for c in cfgs]
     lone = trainers[0]
+    feeds = [DeviceFeed.for_config(c, store) for c in cfgs]
+    fed = all(f is not None for f in feeds)  # "with_data" times the loops `train` runs
+    if fed:
+        lone_fed = bind(fused_step(lone.step_fn, feeds[0]), feeds[0].device_arrays(),
+                        feeds[0].data_key(cfgs[0].train.seed))
+        windows = [iter(f.stream()) for f in feeds]
+        fed_in = fed_arrays(feeds, cfgs)
     keys = jnp.stack([t.base_key for t in trainers])
     hp = member_hparams(cfgs)
     b1 = to_device(next(iters[0]))
@@ -72,17 +82,27 @@ def bench(config: str = "lafan", k: int = 8, steps: int = 20, rounds: int = 3,
         c = f.lower(*state[name], bk, jnp.asarray(0), keys, hp).compile()
         info[name] = {"flops_per_step": _flops(c), "compile_s": time.perf_counter() - t0}
         progs[name] = f
+        if fed:
+            progs[name + "_fed"] = make_vmapped_step(lone, None if w is None or w >= k else w,
+                                                     feeds=feeds)
 
     def run(name, n, fresh):
         p, o = state[name]
         w0, c0 = time.perf_counter(), time.process_time()
         for i in range(n):
-            if name == "lone":
+            s = jnp.asarray(i)
+            if name == "lone" and fresh and fed:
+                p, o, m = lone_fed(p, o, to_device(next(windows[0])), s)
+            elif name == "lone":
                 b = to_device(next(iters[0])) if fresh else b1
-                p, o, m = lone.train_step(p, o, b, jnp.asarray(i))
+                p, o, m = lone.train_step(p, o, b, s)
+            elif fresh and fed:
+                w = stack_host_batches([next(it) for it in windows])
+                p, o, m = progs[name + "_fed"](p, o, fed_in[0], fed_in[1], w, s, fed_in[2],
+                                               keys, hp)
             else:
                 b = stack_host_batches([next(it) for it in iters]) if fresh else bk
-                p, o, m = progs[name](p, o, b, jnp.asarray(i), keys, hp)
+                p, o, m = progs[name](p, o, b, s, keys, hp)
         jax.block_until_ready(m)
         state[name] = [p, o]
         return (time.perf_counter() - w0) / n, (time.process_time() - c0) / n
@@ -104,6 +124,7 @@ def bench(config: str = "lafan", k: int = 8, steps: int = 20, rounds: int = 3,
                 row["throughput_ratio_cpu"] = k * med["lone"][1] / cpu
             res[mode][name] = row
     res.update(config=config, k=k, steps=steps, rounds=rounds, devices=str(jax.devices()),
+               feed="device" if fed else "host",
                overrides=list(overrides))
     return res
 

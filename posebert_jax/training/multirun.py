@@ -128,6 +128,16 @@ def _chains(vm, width: int):
     return chains
 
 
+def fed_arrays(feeds: list, cfgs: list[Config]) -> tuple[dict, dict, jax.Array]:
+    """What a fed vmapped step (`make_vmapped_step(feeds=...)`) takes besides the state: the
+    store once on the device, every member's window tables stacked, every member's data key."""
+    from posebert_jax.training.device_batches import STORE_ARRAYS
+    store = jax.device_put({k: feeds[0].arrays[k] for k in STORE_ARRAYS})
+    n = max(map(len, feeds))
+    tables = stack([jax.device_put(_padded_tables(f, n)) for f in feeds])
+    return store, tables, jnp.stack([f.data_key(c.train.seed) for f, c in zip(feeds, cfgs)])
+
+
 def _padded_tables(feed, n: int) -> dict:
     """A feed's window tables padded to n windows (members with another stride have another
     count; the padding is never indexed: each member draws from its own windows)."""
@@ -192,7 +202,7 @@ def train_vmapped(cfgs: list[Config], workdirs: list[str | Path], *, store=None,
     from posebert_jax.data import pipeline as data_lib
     from posebert_jax.data.derived import resolve_model_config
     from posebert_jax.data.fingerprint import store_fingerprint
-    from posebert_jax.training.device_batches import STORE_ARRAYS, DeviceFeed
+    from posebert_jax.training.device_batches import DeviceFeed
     from posebert_jax.training.device_batches import describe as describe_feed
     from posebert_jax.training.loop import RunBook, run_loop
     from posebert_jax.training.train import Trainer, make_val_batches, open_store
@@ -233,11 +243,8 @@ def train_vmapped(cfgs: list[Config], workdirs: list[str | Path], *, store=None,
         if feeds is None:
             def step_fn(params, opt_state, batch, step):
                 return vstep(params, opt_state, batch, step, keys, hp)
-        else:  # the store once on the device, each member's window tables and data key
-            store_dev = jax.device_put({k: feeds[0].arrays[k] for k in STORE_ARRAYS})
-            tables = stack([jax.device_put(_padded_tables(f, max(map(len, feeds))))
-                            for f in feeds])
-            data_keys = jnp.stack([f.data_key(c.train.seed) for f, c in zip(feeds, cfgs)])
+        else:
+            store_dev, tables, data_keys = fed_arrays(feeds, cfgs)
 
             def step_fn(params, opt_state, windows, step):
                 return vstep(params, opt_state, store_dev, tables, windows, step, data_keys,
