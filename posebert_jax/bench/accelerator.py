@@ -3,8 +3,10 @@
 1. the `smpl` train step at B=256 in fp32 and bf16: ms and the fraction of the chip's matmul peak
    (measured in the same run, n x n x n matmuls; the higher of jax's and torch's rate), beside the
    PyTorch twin on the same chip when torch sees it;
-2. the loop's steps/s (our data pipeline feeding the step) against the step's;
-3. the data path's windows/s against what the step consumes (B x steps/s).
+2. the loop's steps/s (the device feed building each batch in the jitted step, and the host
+   pipeline beside it) against the step's;
+3. the data path's windows/s against what the step consumes (B x steps/s): the device feed's
+   host side (window indices) and the host pipeline.
 
     python -m posebert_jax.bench.accelerator [--cpu-smoke] [--json out.json]
 
@@ -77,18 +79,25 @@ def run(smoke: bool, json_path: str | None = None) -> int:
         print(line, flush=True)
     loop = loop_case(preset, B, T, steps=s["loop_steps"], warmup=s["warmup"], round_steps=5,
                      with_torch=False)
-    print(f"loop {preset} B{B}xT{T} fp32: {loop['jax_loop']['steps_per_s']} steps/s against the "
-          f"step's {loop['jax_step']['steps_per_s']} steps/s (loop/step "
-          f"{loop['jax_loop_over_step']})", flush=True)
-    wps = preset_windows_per_s(preset, B, T, batches=s["data_batches"])
+    print(f"loop {preset} B{B}xT{T} fp32 ({loop['jax_feed']} feed): "
+          f"{loop['jax_loop']['steps_per_s']} steps/s against the step's "
+          f"{loop['jax_step']['steps_per_s']} steps/s (loop/step {loop['jax_loop_over_step']}); "
+          f"on the host pipeline {loop['jax_host_loop']['steps_per_s']} steps/s", flush=True)
     need = B * 1000 / steps["fp32"]["jax_ms_median"]  # the fp32 step's consumption
-    print(f"data path {preset} B{B}xT{T}: {wps:,.0f} windows/s delivered on one host core "
-          f"against {need:,.0f} windows/s the step consumes ({wps / need:.2f}x)")
+    data = {}
+    for feed in ("device", "host"):
+        data[feed] = wps = preset_windows_per_s(preset, B, T, batches=s["data_batches"], feed=feed)
+        what = ("device feed, host side (index stream + transfer)" if feed == "device"
+                else "host pipeline")
+        print(f"data path {preset} B{B}xT{T}, {what}: {wps:,.0f} windows/s on one host core "
+              f"against {need:,.0f} windows/s the step consumes ({wps / need:.2f}x)")
+    wps = data["device"]
     wall = round(time.perf_counter() - t0, 1)
     print(f"{wall} s in all")
     if json_path:
         write_json(json_path, {"machine": machine, "smoke": smoke, "steps": steps, "loop": loop,
                                "data_windows_per_s": round(wps, 1),
+                               "host_pipeline_windows_per_s": round(data["host"], 1),
                                "step_consumes_windows_per_s": round(need, 1), "wall_s": wall})
     return 0
 

@@ -43,9 +43,31 @@ def pipeline_throughput(cfg, store, split=None, *, batch_size: int, batches: int
     return batches * batch_size / dt, first
 
 
-def preset_windows_per_s(preset: str, B: int, T: int, batches: int = 20) -> float:
+def feed_host_throughput(cfg, store, split=None, *, batch_size: int, batches: int,
+                         warmup: int = 2, seed: int = 0) -> tuple[float, float]:
+    """The device feed's host side (`training.device_batches`): (windows/s, CPU ms per batch)
+    of its window-index stream and the transfer of each index batch to the device: all the host
+    does per step when the batch is built in the jitted program. CPU time of this thread's
+    process: the work one core does."""
+    import jax
+
+    from posebert_jax.training.device_batches import DeviceFeed
+    feed = DeviceFeed(cfg, store, split)
+    it = iter(feed.stream(batch_size=batch_size, seed=seed))
+    for _ in range(warmup + 1):
+        jax.block_until_ready(jax.device_put(next(it)))
+    t, c = time.perf_counter(), time.process_time()
+    for _ in range(batches):
+        jax.block_until_ready(jax.device_put(next(it)))
+    dt, dc = time.perf_counter() - t, time.process_time() - c
+    return batches * batch_size / dt, 1000 * dc / batches
+
+
+def preset_windows_per_s(preset: str, B: int, T: int, batches: int = 20,
+                         feed: str = "host") -> float:
     """Windows/s of the training pipeline (the preset's data/mask/augment config) on a synthetic
-    store of the preset's skeleton size (written to a temporary folder)."""
+    store of the preset's skeleton size (written to a temporary folder); feed="device": of the
+    device feed's host side (`feed_host_throughput`)."""
     from posebert_jax.bench.inputs import synthetic_store, with_window
     from posebert_jax.config.loading import load_config
     from posebert_jax.data.store import MotionStore
@@ -53,8 +75,12 @@ def preset_windows_per_s(preset: str, B: int, T: int, batches: int = 20) -> floa
     with tempfile.TemporaryDirectory() as d:
         path = synthetic_store(Path(d) / "store", cfg.model.num_joints, cfg.data.train_split,
                                name="bench")
-        wps, _ = pipeline_throughput(cfg, MotionStore.open(path), batch_size=B, batches=batches,
-                                     warmup=2)
+        if feed == "device":
+            wps, _ = feed_host_throughput(cfg, MotionStore.open(path), batch_size=B,
+                                          batches=batches)
+        else:
+            wps, _ = pipeline_throughput(cfg, MotionStore.open(path), batch_size=B,
+                                         batches=batches, warmup=2)
     return wps
 
 
@@ -103,4 +129,9 @@ def main(argv=None) -> int:
                     batches=args.batches, warmup=5, num_workers=w)
                 print(f"| {r} | {w} | {wps:,.0f} | {wps / args.batch:.1f} | {first:.2f} |",
                       flush=True)
+        wps, ms = feed_host_throughput(augmented_config("rotations", args.window), store, "train",
+                                       batch_size=args.batch, batches=max(args.batches, 200))
+        print(f"| rotations, device feed: host side (index stream + transfer; the batch is "
+              f"built in the jitted step) | 0 | {wps:,.0f} | {wps / args.batch:.1f} | "
+              f"{ms:.2f} ms CPU/batch |")
     return 0

@@ -136,9 +136,11 @@ def run(args) -> int:
         for preset in args.presets:
             B, T = parse_size(args.sizes[0])
             wps = preset_windows_per_s(preset, B, T)
+            fed = preset_windows_per_s(preset, B, T, batches=100, feed="device")
             need = [r["jax_seq_per_s"] for r in records
                     if r["preset"] == preset and r["size"] == args.sizes[0] and "jax_seq_per_s" in r]
             extras[preset] = {"data_windows_per_s": round(wps, 1),
+                              "device_feed_host_windows_per_s": round(fed, 1),
                               "step_consumes_windows_per_s": max(need) if need else None}
         extras["fk_frames_per_s"] = {p: round(fk_frames_per_s(model_preset(p).num_joints), 1)
                                      for p in args.presets}
