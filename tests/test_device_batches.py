@@ -287,3 +287,18 @@ def test_feed_choice(store):
     forced = dataclasses.replace(kp, data=dataclasses.replace(kp.data, feed="device"))
     with pytest.raises(ValueError, match="data.feed='device' needs representation"):
         DB.feed_kind(forced, store)
+
+
+def test_window_batches_cover_every_window_once_per_epoch():
+    n, B = 37, 8  # batches run across epoch ends
+    src = D.WindowBatches(n, B, seed=5)
+    pos = np.concatenate([src[j]["position"] for j in range(3 * n)])
+    win = np.concatenate([src[j]["window"] for j in range(3 * n)])
+    np.testing.assert_array_equal(pos, np.arange(3 * n * B))
+    epochs = win[: (len(win) // n) * n].reshape(-1, n)
+    assert all(np.array_equal(np.sort(e), np.arange(n)) for e in epochs)  # a permutation each
+    assert not np.array_equal(epochs[0], epochs[1])  # reshuffled every epoch
+    again = D.WindowBatches(n, B, seed=5)
+    np.testing.assert_array_equal(again[40]["window"], src[40]["window"])  # random access
+    other = D.WindowBatches(n, B, seed=6)
+    assert not np.array_equal(other[0]["window"], src[0]["window"])

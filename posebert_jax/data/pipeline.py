@@ -63,7 +63,7 @@ from posebert_jax.config.sections import Config, MaskConfig
 
 __all__ = [ "WindowSource", "WindowDraws", "TrainBatch", "BatchTransform", "InputEncoder",
            "make_train_dataset", "make_window_stream", "window_source", "up_axis_and_mirror",
-           "WindowPositions", "input_dim", "no_augmentation",
+           "WindowBatches", "input_dim", "no_augmentation",
            "window_starts", "mean_pose_from_store", "BATCH_KEYS", "REPRESENTATIONS"]
 
 log = logging.getLogger(__name__)
@@ -475,26 +475,54 @@ def train_batch_fn(cfg: Config, store, split=None) -> tuple[TrainBatch, int]:
     return fn, len(src)
 
 
-class WindowPositions:
-    """grain map with index: a batch of window indices -> {"window" (B,) int32, "position" (B,)
-    uint32}, position = the window's place in the stream (batch index * B + row): what the
-    device feed keys every window's draws by, so they do not depend on the shards."""
+class WindowBatches:
+    """grain random-access source of shuffled window-index batches, vectorised: batch j holds the
+    windows at stream positions j B .. j B + B - 1, position p being window perm_e[p mod n] of
+    epoch e = p div n (perm_e a permutation of the n windows seeded by (seed, e); epochs follow
+    each other without a gap, as `repeat().batch()` does). Element j = {"window" (B,) int32,
+    "position" (B,) uint32 (p mod 2^32)}: the device feed keys each window's draws by its
+    position, so they do not depend on the shards.
 
-    def __init__(self, batch_size: int):
-        self.batch_size = int(batch_size)
+    Why not grain's own shuffle: it maps one index at a time (~10 us of Python each, ~0.4 ms
+    per batch of 32); one NumPy slice per batch costs microseconds."""
 
-    def __call__(self, index: int, windows) -> dict:
-        pos = int(index) * self.batch_size + np.arange(self.batch_size, dtype=np.int64)
-        return {"window": np.asarray(windows, np.int32),
-                "position": (pos % (1 << 32)).astype(np.uint32)}
+    EPOCHS = 1 << 20  # the stream's length in epochs: for ever, as far as training goes
+
+    def __init__(self, n: int, batch_size: int, seed: int):
+        self.n, self.batch_size, self.seed = int(n), int(batch_size), int(seed)
+        self._perms: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return self.EPOCHS * self.n // self.batch_size
+
+    def _perm(self, epoch: int) -> np.ndarray:
+        if epoch not in self._perms:
+            if len(self._perms) > 2:  # a stream reads epochs in order: keep the last few
+                self._perms.pop(min(self._perms))
+            rng = np.random.default_rng([self.seed, epoch])
+            self._perms[epoch] = rng.permutation(self.n).astype(np.int32)
+        return self._perms[epoch]
+
+    def __getitem__(self, j: int) -> dict:
+        pos = int(j) * self.batch_size + np.arange(self.batch_size, dtype=np.int64)
+        epoch, k = np.divmod(pos, self.n)
+        e0 = int(epoch[0])
+        win = self._perm(e0)[k]
+        if epoch[-1] != e0:  # the batch runs into the next epoch
+            nxt = epoch != e0
+            win[nxt] = self._perm(e0 + 1)[k[nxt]]
+        return {"window": win, "position": (pos % (1 << 32)).astype(np.uint32)}
+
+    def __getstate__(self):
+        return {**self.__dict__, "_perms": {}}
 
 
 def make_window_stream(cfg: Config, source: WindowSource, *, batch_size: int | None = None,
                        seed: int | None = None, shard_index: int = 0, shard_count: int = 1):
-    """The infinite stream of shuffled window-index batches of `make_train_dataset` (the same
-    windows in the same order for the same seed and batch size), without computing the batches:
-    for `training.device_batches`, which builds them inside the jitted step. A grain IterDataset
-    whose iterator state goes into the checkpoints; read in the calling thread (an index batch
+    """The infinite stream of shuffled window-index batches (`WindowBatches`) over `source`,
+    without computing the batches: for `training.device_batches`, which builds them inside the
+    jitted step. A grain IterDataset whose iterator state (a position) goes into the
+    checkpoints; process p of P reads batches p, p + P, ... Read in the calling thread (a batch
     costs microseconds: a prefetch thread would cost more than it saves)."""
     import grain
 
@@ -504,9 +532,7 @@ def make_window_stream(cfg: Config, source: WindowSource, *, batch_size: int | N
         raise ValueError(f"make_window_stream: batch_size must be >= 1, got {batch_size}")
     if not 0 <= shard_index < shard_count:
         raise ValueError(f"make_window_stream: shard {shard_index} of {shard_count} does not exist")
-    ds = (grain.MapDataset.range(len(source)).seed(int(seed)).shuffle().repeat()
-          .batch(int(batch_size), drop_remainder=True)
-          .map_with_index(WindowPositions(batch_size)))
+    ds = grain.MapDataset.source(WindowBatches(len(source), batch_size, seed))
     if shard_count > 1:
         ds = ds[shard_index::shard_count]
     return ds.to_iter_dataset(grain.ReadOptions(num_threads=0, prefetch_buffer_size=0))
