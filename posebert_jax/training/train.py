@@ -69,6 +69,9 @@ class Trainer:
                                base_key=self.base_key)
         self.train_step = jax.jit(self.step_fn, donate_argnums=(0, 1))
         self.eval_step = jax.jit(partial(eval_step, self.graphdef, self.loss))
+        self._eval_all = jax.jit(lambda params, stacked: jax.lax.map(
+            partial(eval_step, self.graphdef, self.loss, params), stacked))
+        self._val = None  # (the validation batches, stacked)
         self.predict = jax.jit(partial(predict, self.graphdef))
 
     def init_state(self) -> TrainState:
@@ -79,8 +82,12 @@ class Trainer:
         return nnx.merge(self.graphdef, params)
 
     def evaluate(self, params, batches: list[dict]) -> dict:
-        ms = [self.eval_step(params, b) for b in batches]
-        return {k: float(np.mean([jax.device_get(m[k]) for m in ms])) for k in ms[0]}
+        """Mean over `batches` of each loss term: one program over all of them (stacked once
+        per list) and one host transfer, instead of a dispatch and a sync per batch."""
+        if self._val is None or self._val[0] is not batches:
+            self._val = (batches, jax.tree.map(lambda *xs: jnp.stack(xs), *batches))
+        per_batch = jax.device_get(self._eval_all(params, self._val[1]))
+        return {k: float(np.mean(v)) for k, v in per_batch.items()}
 
     def checkpoint_tree(self, state: TrainState) -> dict:
         return {"params": state.params, "opt_state": state.opt_state, "step": jnp.asarray(state.step)}
