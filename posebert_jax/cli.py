@@ -245,13 +245,77 @@ def _add_prepare_parsers(subparsers) -> None:
                    "betas=0 rest offsets (default: approximate built-in offsets)")
 
 
+class _Command(argparse.ArgumentParser):
+    """A sub-command whose options are added on first use (its parsing or its help): some live
+    in modules with heavy imports (refine's pulls in SciPy), and `train` should not pay for
+    them before its first step."""
+
+    def __init__(self, *args, add_arguments=None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._add_arguments = add_arguments
+
+    def _complete(self) -> None:
+        add, self._add_arguments = self._add_arguments, None
+        if add is not None:
+            add(self)
+
+    def parse_known_args(self, args=None, namespace=None):
+        self._complete()
+        return super().parse_known_args(args, namespace)
+
+    def format_usage(self):
+        self._complete()
+        return super().format_usage()
+
+    def format_help(self):
+        self._complete()
+        return super().format_help()
+
+
+def _evaluate_args(p):
+    from posebert_jax.evaluation.arguments import add_evaluate_arguments  # no JAX
+    add_evaluate_arguments(p)
+
+
+def _refine_args(p):
+    from posebert_jax.inference.refine import add_refine_arguments
+    add_refine_arguments(p)
+
+
+def _view_args(p):
+    from posebert_jax.inference.view import add_view_arguments
+    add_view_arguments(p)
+
+
+def _export_args(p):
+    from posebert_jax.inference.export import add_export_arguments
+    add_export_arguments(p)
+
+
+def _import_args(p):
+    from posebert_jax.inference.export import add_import_arguments
+    add_import_arguments(p)
+
+
+def _sweep_args(p):
+    from posebert_jax.sweeps.cli import add_arguments
+    add_arguments(p)
+
+
+def _bench_args(p):
+    from posebert_jax.bench.suite import add_arguments
+    add_arguments(p)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The `posebert-jax` parser. It imports no JAX: a sub-command's options that live in its
+    module are added when that sub-command is parsed or its help shown."""
     parser = argparse.ArgumentParser(
         prog="posebert-jax",
         description="PoseBERT in JAX/Flax: train a transformer that denoises and completes 3D "
                     "pose sequences from motion capture, and evaluate it.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Command)
 
     p = sub.add_parser("demo", help="prepare the real LAFAN1 clips, train, evaluate, write a report",
                        description="The main job: fetch and prepare LAFAN1 (if needed), train the "
@@ -295,41 +359,37 @@ def build_parser() -> argparse.ArgumentParser:
                                    "fill, the frame-drop curve, future prediction, LAFAN1 "
                                    "in-betweening (and MPVPE with --body-model), PoseBERT against "
                                    "the baselines; writes report.md, report.json and plots into "
-                                   "the work dir (or --out).")
-    from posebert_jax.evaluation.tasks import add_evaluate_arguments
-    add_evaluate_arguments(p)
+                                   "the work dir (or --out).",
+                       add_arguments=_evaluate_args)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("refine", help="refine a motion file (.npz / .bvh) with a trained model",
                        description="Denoise and fill a per-frame estimator's output: every frame "
-                                   "filled, same keys / hierarchy out; prints the per-frame cost.")
-    from posebert_jax.inference.refine import add_refine_arguments
-    add_refine_arguments(p)
+                                   "filled, same keys / hierarchy out; prints the per-frame cost.",
+                       add_arguments=_refine_args)
     p.set_defaults(func=cmd_refine)
 
     p = sub.add_parser("view", help="draw a motion file (.npz / .bvh), optionally beside another, "
                                     "as a GIF / MP4",
                        description="An animation of the skeleton a person can watch: any .npz / "
-                                   ".bvh the project reads or writes (refine's outputs too).")
-    from posebert_jax.inference.view import add_view_arguments
-    add_view_arguments(p)
+                                   ".bvh the project reads or writes (refine's outputs too).",
+                       add_arguments=_view_args)
     p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("export", help="export a trained model: .npz / .safetensors weights, ONNX, "
                                       "or the official PyTorch layout",
                        description="Write a trained run's weights as float32 arrays with stable "
                                    "names and the config as JSON (README, 'Exported weights'), "
-                                   "an ONNX inference graph, or the official demo's state dict.")
-    from posebert_jax.inference.export import add_export_arguments, add_import_arguments
-    add_export_arguments(p)
+                                   "an ONNX inference graph, or the official demo's state dict.",
+                       add_arguments=_export_args)
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("import-official", help="convert an official PyTorch PoseBERT checkpoint "
                                                "to our weights file",
                        description="Read the official demo's model_state_dict (needs torch) and "
                                    "write a .npz / .safetensors export that load_model and "
-                                   "numpy_forward run.")
-    add_import_arguments(p)
+                                   "numpy_forward run.",
+                       add_arguments=_import_args)
     p.set_defaults(func=cmd_import_official)
 
     p = sub.add_parser("data", help="print a few training batches' shapes and the pipeline's windows/s")
@@ -347,17 +407,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sweep", help="run a study's points (experiments/*.py), resume them, tabulate them",
                        description="Each point of the study trains in its own work dir and process "
                                    "(finished ones skipped, interrupted ones resumed), is scored on "
-                                   "the test split, and lands in OUT/results.md|csv|png.")
-    from posebert_jax.sweeps.cli import add_arguments as add_sweep_arguments
-    add_sweep_arguments(p)
+                                   "the test split, and lands in OUT/results.md|csv|png.",
+                       add_arguments=_sweep_args)
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("bench", help="time our train step (and with --loop the whole loop, data "
                                      "included) against a PyTorch twin (same model), side by "
                                      "side; --json writes the records",
-                       description="Needs the optional extra: pip install 'posebert-jax[bench]'.")
-    from posebert_jax.bench.suite import add_arguments as add_bench_arguments
-    add_bench_arguments(p)
+                       description="Needs the optional extra: pip install 'posebert-jax[bench]'.",
+                       add_arguments=_bench_args)
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("prepare", help="build a window store from MoCap (LAFAN1, BVH, ASF/AMC, AMASS)")

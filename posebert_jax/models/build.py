@@ -19,11 +19,17 @@ ARCHITECTURES = {"posebert": PoseBERT, "bigru": BiGRU}
 
 def build_model(cfg: PoseBERTConfig, rngs: nnx.Rngs) -> nnx.Module:
     """The model `cfg.arch` names (PoseBERT, or the bidirectional-GRU baseline), initialised
-    from `rngs`."""
+    from `rngs` (whose state advances as the eager constructor's would).
+
+    The constructor runs inside one jitted program: built eagerly, its ~50 initialisers were
+    ~50 small programs to compile or load from the cache at every start. The values are the
+    eager ones, bit for bit (threefry draws and the initialisers' arithmetic do not change
+    under jit; tests/test_build.py)."""
     if cfg.arch not in ARCHITECTURES:
         raise ValueError(f"posebert_jax/models/build.py: unknown model.arch {cfg.arch!r}; "
                          f"one of {sorted(ARCHITECTURES)}")
-    return ARCHITECTURES[cfg.arch](cfg, rngs=rngs)
+    cls = ARCHITECTURES[cfg.arch]
+    return nnx.jit(lambda r: cls(cfg, rngs=r))(rngs)
 
 
 def count_params(model: nnx.Module) -> int:

@@ -1,0 +1,259 @@
+"""A jitted function whose traced program persists across processes (`jax.export`).
+
+The persistent compilation cache (`compile_cache`) skips XLA's compile, but every process still
+traces and lowers the program before it can look the compile up: ~3 s of Python for the
+`lafan` train step on a 2-core CPU, most of what a warm `train` waits before its first step.
+`PersistentJit(fn, static=..., donate_argnums=...)` behaves like `jax.jit(fn, donate_argnums)`,
+and for each argument signature it loads the program's serialised `jax.export.Exported` from
+a folder beside the compilation cache, or traces, exports and saves it (one atomic write: a
+reader sees a whole entry or none). It then always runs the exported program, in the process
+that exported it too, so every process compiles (or reads from the cache) the same one.
+
+An entry's name is a hash of everything the traced program depends on: jax / jaxlib / flax /
+optax / numpy versions, the source of this package, the backend, the trace-affecting JAX
+options, `static` (the configuration the function closes over), and the arguments' pytree
+structure, shapes and dtypes. Any failure (no folder, an unreadable entry, a program export
+does not support, several devices) logs one line and falls back to the plain `jax.jit`;
+`POSEBERT_JAX_COMPILE_CACHE=0` (or a process that never enabled the compilation cache) turns
+it off. Entries beyond `MAX_ENTRIES` are removed, least recently used first.
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import logging
+import os
+import pickle
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+
+from posebert_jax.common.files import atomic_write
+from posebert_jax.training.compile_cache import cache_dir
+
+__all__ = ["PersistentJit", "exported_dir", "MAX_ENTRIES"]
+
+log = logging.getLogger(__name__)
+FORMAT = 1
+MAX_ENTRIES = 64
+SUFFIX = ".exported"
+# Options that change what tracing produces (the compile options are the XLA cache's business).
+_TRACE_OPTIONS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_default_prng_impl",
+                  "jax_numpy_rank_promotion", "jax_numpy_dtype_promotion",
+                  "jax_threefry_partitionable", "jax_enable_checks", "jax_debug_nans",
+                  "jax_debug_infs")
+
+
+def exported_dir() -> Path | None:
+    """`<compilation cache folder>-exported`, or None when the compilation cache is off (turned
+    off by POSEBERT_JAX_COMPILE_CACHE=0, or never enabled in this process)."""
+    if cache_dir() is None:
+        return None
+    xla = jax.config.jax_compilation_cache_dir
+    if not xla:
+        return None
+    xla = Path(xla)
+    return xla.with_name(xla.name + "-exported")
+
+
+@functools.lru_cache(maxsize=1)
+def _source_hash() -> str:
+    """The package's Python source: an edit to any module the program traces invalidates it."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def _versions() -> list[str]:
+    out = []
+    for name in ("jax", "jaxlib", "flax", "optax", "numpy"):
+        module = sys.modules.get(name)
+        out.append(f"{name}={getattr(module, '__version__', None)}")
+    return out
+
+
+def _trace_options() -> list[str]:
+    out = []
+    for name in _TRACE_OPTIONS:
+        try:
+            out.append(f"{name}={getattr(jax.config, name)!r}")
+        except (AttributeError, KeyError, ValueError):  # an option this JAX does not have
+            pass
+    return out
+
+
+def _fingerprint(static: Any) -> bytes:
+    if isinstance(static, bytes):
+        return static
+    if isinstance(static, str):
+        return static.encode()
+    return pickle.dumps(static, protocol=4)  # full contents (a repr would elide big arrays)
+
+
+def _signature(leaves) -> tuple:
+    return tuple((x.shape, x.dtype, x.weak_type) for x in leaves)
+
+
+class PersistentJit:
+    """`jax.jit(fn, donate_argnums=donate_argnums)` (positional arguments only) whose traced
+    program is kept on disk. `static`: what `fn` closes over (str, bytes, or any picklable
+    object: a config), part of every entry's name. `name`: the entries' file prefix.
+    `folder`: where the entries live (default `exported_dir()`; None: plain jit)."""
+
+    def __init__(self, fn: Callable, *, static: Any, donate_argnums: tuple[int, ...] = (),
+                 name: str | None = None, folder: Path | str | None | object = ...):
+        self.fn = fn
+        self._folder = folder  # ...: exported_dir() when first called
+        self.donate_argnums = tuple(donate_argnums)
+        self.jitted = jax.jit(fn, donate_argnums=self.donate_argnums)
+        self.name = name or getattr(getattr(fn, "func", fn), "__name__", "fn")
+        try:
+            self._static = _fingerprint(static)
+        except Exception as e:  # unpicklable: this function cannot be named, so it is not kept
+            log.warning("%s: static part cannot be fingerprinted (%s: %s); plain jit",
+                        self.name, type(e).__name__, e)
+            self._static = None
+        self._runs: dict = {}  # (in_tree, signature) -> run(args, leaves)
+        self.sources: dict = {}  # the same keys -> "loaded" | "exported" | "jit" (for tests, logs)
+
+    def lower(self, *args, **kwargs):
+        """The plain jit's lowering (cost analysis, FLOP counts)."""
+        return self.jitted.lower(*args, **kwargs)
+
+    def __call__(self, *args):
+        leaves, in_tree = jax.tree.flatten(args)
+        try:
+            key = (in_tree, _signature(leaves))
+        except AttributeError:  # a leaf that is not a JAX array (a Python scalar, NumPy)
+            return self.jitted(*args)
+        run = self._runs.get(key)
+        if run is None:
+            run = self._runs[key] = self._prepare(args, leaves, in_tree, key)
+        return run(args, leaves)
+
+    def _plain(self, args, leaves):
+        return self.jitted(*args)
+
+    def _prepare(self, args, leaves, in_tree, key):
+        self.sources[key] = "jit"
+        try:
+            folder = exported_dir() if self._folder is ... else self._folder
+            if folder is None or self._static is None:
+                return self._plain
+            if any(isinstance(x, jax.core.Tracer) for x in leaves):  # called inside a trace
+                return self._plain
+            if len({d for x in leaves for d in x.sharding.device_set}) != 1:
+                log.debug("%s: arguments on several devices: plain jit", self.name)
+                return self._plain
+            folder = Path(folder)
+            path = folder / f"{self.name}-{self._entry_hash(key)}{SUFFIX}"
+            entry = self._load(path)
+            source = "loaded"
+            if entry is None:
+                entry, source = self._export(in_tree, leaves), "exported"
+                folder.mkdir(parents=True, exist_ok=True)
+                atomic_write(path, pickle.dumps(entry, protocol=4))
+                _prune(folder)
+            exported = jax.export.deserialize(bytearray(entry["exported"]))
+            run = self._runner(exported, entry["out_tree"], args)
+        except Exception as e:  # any failure costs the trace it meant to save, nothing more
+            self._fall_back(e)
+            return self._plain
+        self.sources[key] = source
+
+        def first(args, leaves):
+            """The first call lowers the exported program: a failure there (before anything
+            ran, so before any donation) falls back too."""
+            try:
+                out = run(args, leaves)
+            except Exception as e:
+                if any(x.is_deleted() for x in leaves):
+                    raise
+                self._fall_back(e)
+                self._runs[key], self.sources[key] = self._plain, "jit"
+                return self._plain(args, leaves)
+            self._runs[key] = run
+            return out
+        return first
+
+    def _fall_back(self, e: Exception) -> None:
+        log.warning("%s: no persisted program (%s: %s); tracing it as usual", self.name,
+                    type(e).__name__, e)
+
+    def _entry_hash(self, key) -> str:
+        in_tree, signature = key
+        device = jax.devices()[0]
+        parts = [f"format={FORMAT}", *_versions(), _source_hash(), self.name,
+                 f"{device.platform}:{device.device_kind}:{jax.device_count()}",
+                 *_trace_options(), f"donate={self.donate_argnums}", str(in_tree),
+                 repr(signature)]
+        h = hashlib.sha256(self._static)
+        for part in parts:
+            h.update(b"\0" + part.encode())
+        return h.hexdigest()[:32]
+
+    def _load(self, path: Path) -> dict | None:
+        try:
+            blob = path.read_bytes()
+        except FileNotFoundError:
+            return None
+        try:
+            entry = pickle.loads(blob)
+            if entry.get("format") != FORMAT:
+                raise ValueError(f"format {entry.get('format')!r}, expected {FORMAT}")
+        except Exception as e:  # a foreign or damaged file: export again over it
+            log.warning("%s: unreadable persisted program %s (%s: %s); exporting it again",
+                        self.name, path, type(e).__name__, e)
+            return None
+        try:
+            os.utime(path)  # least recently used goes first in _prune
+        except OSError:
+            pass
+        return entry
+
+    def _export(self, in_tree, leaves) -> dict:
+        """Exports `fn` over the flat leaves: the exported calling convention then holds only
+        tuples and lists (custom nodes such as nnx.State need no serialisation registry), and
+        the output structure travels beside it."""
+        out_trees = []
+
+        def flat(*flat_args):
+            out_leaves, out_tree = jax.tree.flatten(self.fn(*jax.tree.unflatten(in_tree,
+                                                                              flat_args)))
+            out_trees.append(out_tree)
+            return out_leaves
+        specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type) for x in leaves]
+        exported = jax.export.export(jax.jit(flat))(*specs)
+        return {"format": FORMAT, "name": self.name, "out_tree": out_trees[-1],
+                "exported": bytes(exported.serialize())}
+
+    def _runner(self, exported, out_tree, args):
+        start, donate = 0, []
+        for i, a in enumerate(args):
+            n = len(jax.tree.leaves(a))
+            if i in self.donate_argnums:
+                donate.extend(range(start, start + n))
+            start += n
+        call = jax.jit(exported.call, donate_argnums=tuple(donate))
+
+        def run(args, leaves):
+            return jax.tree.unflatten(out_tree, call(*leaves))
+        return run
+
+
+def _prune(folder: Path) -> None:
+    entries = []
+    for path in folder.glob(f"*{SUFFIX}"):
+        try:
+            entries.append((path.stat().st_mtime, path))
+        except OSError:  # another process removed it first
+            pass
+    for _, old in sorted(entries, reverse=True)[MAX_ENTRIES:]:
+        try:
+            old.unlink()
+        except OSError:  # another process removed it first
+            pass
