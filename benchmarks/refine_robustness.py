@@ -1,13 +1,17 @@
 """`refine` against the baselines on the error models real per-frame estimators make.
 
-    python benchmarks/refine_robustness.py --model /tmp/refine_run [--split test] [--seeds 3]
+    python benchmarks/refine_robustness.py --model RUN [RUN ...] [--split test] [--draws 2]
+    python benchmarks/refine_robustness.py --seeds 3 --train-out runs/refine_seeds  # trains them
 
-For each error model applied to the clean test clips (MPJPE mm, FK root at the origin, mean over
-seeds): the input (missing frames = nearest observed), nearest-fill + Savitzky-Golay (9, 2),
-slerp interpolation of missing frames (+ SG), the model alone (sliding windows, no refine
-steps) and `refine` (outlier rejection, long-gap prefill + blend, noise fallback). For gap
-models also the error inside the gaps and on the observed frames around them (+-T).
-Prints one Markdown table; numbers depend on the model, so rerun after training.
+For each error model applied to the clean clips of --split (MPJPE mm, FK root at the origin,
+mean over noise draws and clips): the input (missing frames = nearest observed), nearest-fill +
+Savitzky-Golay, slerp interpolation of missing frames (+ SG), the model alone (sliding
+windows, no refine steps) and `refine` (outlier rejection, long-gap prefill + blend, noise
+fallback). Both SG baselines are tuned per error model on --tune-split (validation;
+`evaluation.baseline_tuning`, the same draws scheme). For gap models also the error inside the
+gaps and on the observed frames around them (+-T). With several models (one per training seed)
+every cell is the mean (min-max) over them and the verdict applies the win rule
+(`evaluation.spread`). Prints one Markdown table; numbers depend on the model.
 """
 from __future__ import annotations
 
@@ -89,38 +93,93 @@ def error_models():
     return out
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--model", required=True, help="a work dir or an exported weights file")
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", nargs="+", default=None,
+                    help="work dirs or exported weights files, one per training seed (default: "
+                         "train --seeds of --config into --train-out)")
+    ap.add_argument("--seeds", type=int, default=3,
+                    help="without --model: training seeds of --config (train.seed = 0..N-1; "
+                         "default: %(default)s)")
+    ap.add_argument("--train-out", default="runs/refine_seeds", help="where --seeds trains")
+    ap.add_argument("--config", default="lafan", help="the recipe --seeds trains (default: the "
+                    "demo's main model, %(default)s)")
+    ap.add_argument("--steps", type=int, default=2600,
+                    help="train.steps of each seed (default: %(default)s, the demo's main model "
+                         "on the README's stand-in machine)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--store", default=None, help="the clips' store (default: the run's)")
     ap.add_argument("--split", default="val",
                     help="split to score (default: %(default)s: refine's thresholds are chosen here; --split test for the final report)")
-    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--tune-split", default="val",
+                    help="split the Savitzky-Golay baselines are tuned on, per error model "
+                         "(default: %(default)s)")
+    ap.add_argument("--draws", type=int, default=2, help="noise draws per clip and model")
     ap.add_argument("--only", default=None, help="substring of the error models to run")
     ap.add_argument("--json", default=None)
-    args = ap.parse_args()
-    model = load_refine_model(args.model)
-    store = MotionStore.open(args.store or model.data_cfg.store)
-    seqs = split_rotmats(store, args.split)
-    skel = store.skeleton
+    return ap
+
+
+def train_seeds(a) -> list[str]:
+    """The work dirs of --seeds runs of --config (trained, or resumed / reused when there)."""
+    from posebert_jax.config.loading import apply_overrides, load_config
+    from posebert_jax.training.train import train_and_evaluate
+    cfg = load_config(a.config)
+    store = None
+    if a.store is None and a.config.startswith("lafan"):
+        from posebert_jax.data.sources.lafan import ensure_lafan
+        store = ensure_lafan(None)
+    sets = ([f"data.store={a.store or str(store.path)!r}"] if (a.store or store) else []) + list(a.set)
+    dirs = []
+    for k in range(a.seeds):
+        wd = f"{a.train_out}/seed{k}"
+        train_and_evaluate(apply_overrides(cfg, sets + [f"train.seed={k}", f"train.steps={a.steps}"]),
+                           wd, store=store)
+        dirs.append(wd)
+    return dirs
+
+
+def _draw_set(clips, draws):
+    """The clips once per noise draw, and the seed of each (draw, clip): 1000 * draw + clip."""
+    return [c for _ in range(draws) for c in clips], \
+        [1000 * d + k for d in range(draws) for k in range(len(clips))]
+
+
+def tune_filters(store, split, skel, models, draws) -> dict:
+    """SG after nearest fill and after slerp fill, tuned per error model on `split`."""
+    from posebert_jax.evaluation.baseline_tuning import check_tuning_split, tune_error_models
+    check_tuning_split(split, store.path)
+    clips, seeds = _draw_set(split_rotmats(store, split), draws)
+
+    def perturb(make):
+        def f(i, clean):
+            noisy, vis = make(np.random.default_rng(seeds[i]), clean)
+            return noisy.astype(np.float32), vis
+        return f
+    return tune_error_models(clips, skel, {n: perturb(m) for n, m in models.items()}, split=split,
+                             methods=("savgol", "slerp_savgol"))
+
+
+def score_model(model, seqs, skel, models, tuning, draws) -> dict:
+    """{error model: {"<method>/<frames>": MPJPE mm (mean over draws and clips), "info/...", ...}}."""
+    from posebert_jax.evaluation.baseline_tuning import params_for
     T = model.window
     gts = [positions_from_rotmats(s, skel) for s in seqs]
-    rows = []
-    for name, make in error_models().items():
-        if args.only and args.only not in name:
-            continue
+    out = {}
+    for name, make in models.items():
+        sg, ssg = params_for(tuning, name, "savgol"), params_for(tuning, name, "slerp_savgol")
         acc: dict[str, list] = {}
         t_model = []
-        for seed in range(args.seeds):
+        for seed in range(draws):
             for k, clean in enumerate(seqs):
                 rng = np.random.default_rng(1000 * seed + k)
                 noisy, vis = make(rng, clean)
                 noisy = noisy.astype(np.float32)
                 preds = {
                     "input": baselines.fill_nearest(noisy, vis),
-                    "savgol": baselines.savgol_baseline(noisy, vis),
+                    "savgol": baselines.savgol_baseline(noisy, vis, **sg),
                     "slerp": baselines.fill_slerp(noisy, vis),
-                    "slerp+sg": baselines.savgol_baseline(baselines.fill_slerp(noisy, vis)),
+                    "slerp+sg": baselines.savgol_baseline(baselines.fill_slerp(noisy, vis), **ssg),
                 }
                 preds["model"] = refine_rotmats(model, noisy, vis, RAW)[0]
                 t0 = time.perf_counter()
@@ -139,24 +198,61 @@ def main():
                         acc.setdefault(f"{meth}/{s_name}", []).append(1000 * pe[m].mean())
                 acc.setdefault("info/outliers", []).append(info["outliers"])
                 acc.setdefault("info/noise", []).append(info["noise_estimate_rad"])
-        row = {"error model": name, **{k: float(np.mean(v)) for k, v in acc.items()},
-               "refine ms/frame": 1000 * float(np.median(t_model))}
-        rows.append(row)
-        print(json.dumps(row), flush=True)
-    meths = ["input", "savgol", "slerp", "slerp+sg", "model", "refine"]
-    print("\n| error model | frames | " + " | ".join(meths) + " | refine/SG | noise est. | outliers |")
-    print("|---|---|" + "---|" * (len(meths) + 3))
-    for r in rows:
+        out[name] = {**{k: float(np.mean(v)) for k, v in acc.items()},
+                     "refine ms/frame": 1000 * float(np.median(t_model))}
+        print(json.dumps({"error model": name, **out[name]}), flush=True)
+    return out
+
+
+METHODS = ["input", "savgol", "slerp", "slerp+sg", "model", "refine"]
+
+
+def table(per_model: list[dict], tuning: dict) -> str:
+    """One Markdown line per (error model, frames): mean (min-max) over the models, refine / SG
+    of the means, the tuned SG values and the win rule's verdict."""
+    from posebert_jax.evaluation.baseline_tuning import params_for
+    from posebert_jax.evaluation.spread import format_cell, summarise, verdict
+    lines = [f"{len(per_model)} model(s) (training seeds); SG tuned per error model on the "
+             f"{tuning['split']!r} split ({tuning['budget']} trials each); cells: mean (min-max) "
+             "over the models; verdict: the win rule (margin > the larger spread).", "",
+             "| error model | frames | " + " | ".join(METHODS) + " | refine/SG | SG (w, o) | "
+             "slerp+SG (w, o) | noise est. | outliers | verdict |",
+             "|---|---|" + "---|" * (len(METHODS) + 6)]
+    for name in per_model[0]:
+        rows = [m[name] for m in per_model]
+        sg = tuple(params_for(tuning, name, "savgol").values())
+        ssg = tuple(params_for(tuning, name, "slerp_savgol").values())
         for s_name in ("all", "missing", "around"):
-            if f"input/{s_name}" not in r:
+            if f"input/{s_name}" not in rows[0]:
                 continue
-            vals = " | ".join(f"{r[f'{m}/{s_name}']:.1f}" for m in meths)
-            print(f"| {r['error model']} | {s_name} | {vals} | "
-                  f"{r[f'refine/{s_name}'] / r[f'savgol/{s_name}']:.2f} | "
-                  f"{r['info/noise']:.3f} | {r['info/outliers']:.0f} |")
+            vals = {m: summarise(r[f"{m}/{s_name}"] for r in rows) for m in METHODS}
+            ratio = vals["refine"]["mean"] / vals["savgol"]["mean"]
+            v = verdict(vals)
+            lines.append(f"| {name} | {s_name} | " + " | ".join(format_cell(vals[m]) for m in METHODS)
+                         + f" | {ratio:.2f} | {sg} | {ssg} | "
+                           f"{np.mean([r['info/noise'] for r in rows]):.3f} | "
+                           f"{np.mean([r['info/outliers'] for r in rows]):.0f} | {v['text']} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    paths = args.model or train_seeds(args)
+    models = [load_refine_model(p) for p in paths]
+    store = MotionStore.open(args.store or models[0].data_cfg.store)
+    for split in (args.split, args.tune_split):
+        if split not in store.splits:
+            raise SystemExit(f"{store.path}: no split {split!r} (it has {', '.join(store.splits)})")
+    seqs = split_rotmats(store, args.split)
+    skel = store.skeleton
+    chosen = {n: m for n, m in error_models().items() if not args.only or args.only in n}
+    tuning = tune_filters(store, args.tune_split, skel, chosen, args.draws)
+    per_model = [score_model(m, seqs, skel, chosen, tuning, args.draws) for m in models]
+    print("\n" + table(per_model, tuning))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=2)
+        from posebert_jax.common.files import write_json
+        write_json(args.json, {"models": [str(p) for p in paths], "split": args.split,
+                               "tuning": tuning, "per_model": per_model})
 
 
 if __name__ == "__main__":

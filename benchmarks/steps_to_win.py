@@ -10,7 +10,8 @@ main model (same loop, validation every `--every` steps, the cosine schedule of 
 `train.steps`, so step k of this run is step k of a demo run that the time limit stops at k),
 keeping a checkpoint every `--every` steps. Then it scores every checkpoint with the demo's
 evaluation code (`evaluate_sequences` with DENOISE / FILL on `--split`, default "val": a recipe
-or a budget is chosen on validation; `--split test` only for the final report) and prints, per
+or a budget is chosen on validation; `--split test` only for the final report), against the
+input and Savitzky-Golay tuned per task on validation (`tasks.tune_baselines`), and prints, per
 step: validation loss, denoise MPJPE, fill MPJPE (all frames, missing and visible frames), and
 the demo's pick at that step (the best checkpoint by validation so far, what a demo stopped
 there would report). The last line names the first step whose demo pick beats Savitzky-Golay
@@ -57,7 +58,9 @@ def main(argv=None) -> dict:
     from posebert_jax.common.files import write_json
     from posebert_jax.config.loading import apply_overrides, load_config
     from posebert_jax.data.sources.lafan import ensure_lafan
+    from posebert_jax.evaluation.baseline_tuning import markdown_table
     from posebert_jax.evaluation.evaluate import DENOISE, FILL, evaluate_sequences, split_rotmats
+    from posebert_jax.evaluation.tasks import score_task, tune_baselines
     from posebert_jax.training.checkpoint import RunCheckpointer
     from posebert_jax.training.train import TrainState, train_and_evaluate
 
@@ -82,8 +85,10 @@ def main(argv=None) -> dict:
     scored = split_rotmats(store, a.split)
     sk = store.skeleton
     t_eval = time.perf_counter()
-    base = {name: evaluate_sequences(scored, sk, task, methods=("input", "slerp", "savgol"),
-                                     full_metrics=False)
+    # the filters tuned on validation (their values printed below), as every report tunes them
+    tuning = tune_baselines(store, tasks=("denoise", "fill"))
+    base = {name: score_task(scored, sk, task, model=None, tuning=tuning,
+                             methods=("input", "slerp", "savgol"), full_metrics=False)
             for name, task in (("denoise", DENOISE), ("fill", FILL))}
     ckpt = RunCheckpointer(out / "run", keep=n_ckpt, read_only=True)
     like = trainer.checkpoint_tree(TrainState(res["last_params"], trainer.tx.init(res["last_params"]), 0))
@@ -127,6 +132,7 @@ def main(argv=None) -> dict:
     print(f"baselines: denoise input {b['denoise']['input']} / SG {b['denoise']['savgol']}; "
           f"fill input {b['fill']['input']} / SG {b['fill']['savgol']} / slerp {b['fill']['slerp']} "
           f"(missing frames: input {b['fill_missing']['input']}, slerp {b['fill_missing']['slerp']})\n")
+    print(markdown_table(tuning) + "\n")
     print("| step | val loss | denoise | fill | fill missing | fill visible | beats SG+input | "
           "demo pick (best val) | pick denoise | pick fill | pick wins |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -141,7 +147,7 @@ def main(argv=None) -> dict:
     result = {"config": a.config, "overrides": a.set, "split": a.split, "steps": res["steps"],
               "seconds": round(res["seconds"], 1), "ms_per_step": round(res["ms_per_step"], 2),
               "matmul_peak_gflops": round(peak, 1), "schedule_steps": horizon,
-              "baselines": b, "rows": rows, "first_win_step": first_win,
+              "baselines": b, "baseline_tuning": tuning, "rows": rows, "first_win_step": first_win,
               "eval_seconds": round(eval_s, 1)}
     if a.json:
         write_json(a.json, result)

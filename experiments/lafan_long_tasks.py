@@ -8,7 +8,11 @@
         --splits val --compare tail=mask.tail_prob=0.3,model.extrapolate=0.0 ext=base ... --no-report
 
 The base point is the preset as it is now (`model.extrapolate=0.8`) at 3,000 steps; the others
-turn the extrapolation off, as the preset was when they were measured.
+turn the extrapolation off, as the preset was when they were measured. The bi-GRU point shares
+the "extrapolation off" point's recipe (3,000 steps, no extrapolation): compare it with that
+row, not with the 9,000-step preset. For the preset's own recipe, both models trained alike
+(9,000 steps, the extrapolation, best-by-validation checkpoint) over seeds:
+`python benchmarks/seed_spread.py tasks --config lafan_long --compare bigru --seeds 3`.
 
 The sweep's own table scores denoise / fill on SPLIT (validation, where a lever is chosen);
 `evaluate --splits val --compare` gives the rest. The table below was measured on the test split

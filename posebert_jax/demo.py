@@ -4,9 +4,11 @@
 2. Train the `lafan` preset on the train split (test.bvh + the first 70% of test2.bvh), keeping
    the checkpoint that scores best on the validation split carved from test.bvh.
 3. Train a second model without any of test2.bvh (the cross-clip model).
-4. Evaluate on frames neither model trained on: denoising (0.05 rad axis-angle noise) and filling
-   (30% of frames dropped in blocks) on the held-out test split of test2.bvh, and cross-clip
-   denoising on all of test2.bvh with the cross-clip model.
+4. Tune the baselines (Savitzky-Golay window and order, the median window) per error model on
+   the validation split (`evaluation.baseline_tuning`), then evaluate on frames neither model
+   trained on: denoising (0.05 rad axis-angle noise) and filling (30% of frames dropped in
+   blocks) on the held-out test split of test2.bvh, and cross-clip denoising on all of
+   test2.bvh with the cross-clip model.
 5. Write report.json, report.md, loss_curves.png, example.png and animation.gif (4 s of the
    test split under both tasks: ground truth, input, Savitzky-Golay, PoseBERT) into the output
    folder, and the fill task's input and PoseBERT output as example_input.npz /
@@ -25,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from posebert_jax.config.loading import apply_overrides, load_config, save_config
-from posebert_jax.evaluation.evaluate import (DENOISE, FILL, evaluate_sequences, format_table,
-                                   make_task_input, predict_sequence, split_rotmats)
+from posebert_jax.evaluation.evaluate import (DENOISE, FILL, format_table, make_task_input,
+                                              predict_sequence, split_rotmats)
 from posebert_jax.data.sources.lafan import ensure_lafan
 from posebert_jax.data.representations import rotations_to_input
 from posebert_jax.training.train import train_and_evaluate
@@ -73,8 +75,10 @@ def plot_loss_curves(runs: dict[str, list[dict]], path: Path) -> None:
     plt.close(fig)
 
 
-def plot_example(clean, skeleton, predict_fn, window, path: Path, *, frames=120) -> None:
-    """A wrist's height over time: ground truth, noisy input, Savitzky-Golay, PoseBERT."""
+def plot_example(clean, skeleton, predict_fn, window, path: Path, *, frames=120,
+                 savgol: dict | None = None) -> None:
+    """A wrist's height over time: ground truth, noisy input, Savitzky-Golay (`savgol`: its
+    {"window", "order"}, default (9, 2)), PoseBERT."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -89,7 +93,8 @@ def plot_example(clean, skeleton, predict_fn, window, path: Path, *, frames=120)
     j = next((i for i, n in enumerate(names) if "hand" in n or "wrist" in n), len(names) - 1)
     fig, ax = plt.subplots(figsize=(8, 3.5))
     for rot, label, style in ((clean, "ground truth", "k-"), (noisy, "noisy input", "C3:"),
-                              (savgol_baseline(noisy, mask), "Savitzky-Golay", "C1-"),
+                              (savgol_baseline(noisy, mask, **(savgol or {})), "Savitzky-Golay",
+                               "C1-"),
                               (pred, "PoseBERT", "C0-")):
         pos = positions_from_rotmats(rot, skeleton)
         ax.plot(1000 * pos[:, j, 1], style, label=label, lw=1.2)
@@ -103,13 +108,15 @@ def plot_example(clean, skeleton, predict_fn, window, path: Path, *, frames=120)
 
 
 def write_demo_animation(out: Path, clean, skeleton, *, model=None, predict_fn=None,
-                         window: int = 16, seconds: float = 4.0, fps: float = 30.0) -> dict:
+                         window: int = 16, seconds: float = 4.0, fps: float = 30.0,
+                         savgol: dict | None = None) -> dict:
     """animation.gif (both tasks, four methods side by side) and the fill task's input and
-    PoseBERT joint positions as example_input.npz / example_posebert.npz (what `view` draws)."""
+    PoseBERT joint positions as example_input.npz / example_posebert.npz (what `view` draws).
+    savgol: {task: {"window", "order"}}, the tuned Savitzky-Golay of each task."""
     from posebert_jax.common.files import atomic_write
     from posebert_jax.evaluation.animation import render_task_clips, task_clips
     clips = task_clips(clean, None, skeleton, model, predict_fn=predict_fn, window=window,
-                       seconds=seconds, fps=fps)
+                       seconds=seconds, fps=fps, savgol=savgol)
     info = render_task_clips(clips, out / "animation.gif")
     parents = np.asarray(skeleton.parents, np.int64)
     for method in ("input", "posebert"):
@@ -151,17 +158,22 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
     print(f"[2/3] training the cross-clip model (no test2.bvh), work dir {out / 'run_cross_clip'}")
     cross = train_and_evaluate(cross_cfg, out / "run_cross_clip", store=store, progress=progress)
 
-    print("[3/3] evaluating on held-out frames")
+    from posebert_jax.evaluation.baseline_tuning import markdown_table, params_for
+    from posebert_jax.evaluation.evaluate import sequence_model
+    from posebert_jax.evaluation.tasks import quick_tasks, score_task, tune_baselines
+    sk = store.skeleton
+    main_model = sequence_model(main["trainer"], main["params"], main["config"], sk)
+    cross_model = sequence_model(cross["trainer"], cross["params"], cross["config"], sk)
+    print("[3/3] tuning the baselines on the validation split, evaluating on held-out frames")
+    tuning = tune_baselines(store, main_model, tasks=("denoise", "fill", "drop"))
     test = split_rotmats(store, "test")
     cross_seqs = split_rotmats(store, "cross_clip")
-    sk = store.skeleton
     report = {
-        "denoise": evaluate_sequences(test, sk, DENOISE, predict_fn=_predictor(main), window=window),
-        "fill": evaluate_sequences(test, sk, FILL, predict_fn=_predictor(main), window=window),
-        "cross_clip_denoise": evaluate_sequences(cross_seqs, sk, DENOISE,
-                                                 predict_fn=_predictor(cross), window=window),
-        "cross_clip_fill": evaluate_sequences(cross_seqs, sk, FILL, predict_fn=_predictor(cross),
-                                              window=window),
+        "denoise": score_task(test, sk, DENOISE, model=main_model, tuning=tuning),
+        "fill": score_task(test, sk, FILL, model=main_model, tuning=tuning),
+        "cross_clip_denoise": score_task(cross_seqs, sk, DENOISE, model=cross_model,
+                                         tuning=tuning),
+        "cross_clip_fill": score_task(cross_seqs, sk, FILL, model=cross_model, tuning=tuning),
         "training": {"main": _train_summary(main), "cross_clip": _train_summary(cross),
                      "budget_minutes": minutes, "main_share": MAIN_SHARE},
         "store": str(store.path),
@@ -170,22 +182,24 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
                     "denoise: N(0, 0.05 rad) on every joint's axis-angle; fill: 30% of frames "
                     "dropped in blocks of 1-8, input = nearest visible frame; test = "
                     "test2.bvh[2825:3945] (never trained on), cross_clip = all of test2.bvh, "
-                    "evaluated with the model trained without test2.bvh",
+                    "evaluated with the model trained without test2.bvh; Savitzky-Golay and the "
+                    "median tuned per error model on the validation split (baseline_tuning)",
+        "baseline_tuning": tuning,
     }
-    from posebert_jax.evaluation.evaluate import sequence_model
-    from posebert_jax.evaluation.tasks import quick_tasks
-    main_model = sequence_model(main["trainer"], main["params"], main["config"], sk)
-    quick = quick_tasks(main_model, store)
+    quick = quick_tasks(main_model, store, tuning=tuning)
     report.update({k: v for k, v in quick.items() if k.startswith(("drop_curve", "future", "inbetween"))})
     report["seconds"] = round(time.perf_counter() - t0, 1)
     save_config(main["config"], out / "config_main.json")
     save_config(cross["config"], out / "config_cross_clip.json")
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     plot_loss_curves({"main": main["history"], "cross-clip": cross["history"]}, out / "loss_curves.png")
-    plot_example(test[0], sk, _predictor(main), window, out / "example.png")
+    plot_example(test[0], sk, _predictor(main), window, out / "example.png",
+                 savgol=params_for(tuning, "denoise", "savgol"))
     # after every number: its own task draws, so the report's numbers do not depend on it
-    write_demo_animation(out, test[0], sk, model=main_model)
+    write_demo_animation(out, test[0], sk, model=main_model,
+                         savgol={t: params_for(tuning, t, "savgol") for t in ("denoise", "fill")})
     md = (f"# PoseBERT demo on LAFAN1\n\n{format_table(report)}\n\nMPJPE in mm. {report['protocol']}.\n\n"
+          f"## Baselines\n\n{markdown_table(tuning)}\n\n"
           f"Training: {json.dumps(report['training'])}\n\n![loss](loss_curves.png)\n\n"
           f"![example](example.png)\n\n![animation: denoise and fill rows; ground truth, input, "
           f"Savitzky-Golay, PoseBERT](animation.gif)\n")

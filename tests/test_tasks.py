@@ -307,6 +307,7 @@ def test_run_tasks_and_write_report(tmp_path):
 
 def test_cli_evaluate_writes_a_report_and_refuses_to_overwrite(tmp_path, capsys):
     from posebert_jax.cli import main
+    from posebert_jax.data.store import MotionStore
     store = write_tiny_store(tmp_path / "store")
     run = tmp_path / "run"
     assert main(["train", "--config", "tiny", "--workdir", str(run), "--no-progress", "--set",
@@ -321,6 +322,20 @@ def test_cli_evaluate_writes_a_report_and_refuses_to_overwrite(tmp_path, capsys)
     assert fut[2] is not None and fut[20] is None      # window 8: 4 + 20 does not fit
     assert all(r["posebert"] is None for r in res["inbetween"])
     assert (run / "report.md").exists() and (run / "drop_curve.png").exists()
+    # the animation a person can watch: both tasks, the skeleton moving frame to frame
+    from PIL import Image
+    rep = json.loads((run / "report.json").read_text())
+    im = Image.open(run / "animation.gif")
+    n_test = len(MotionStore.open(store).split_sequences("test"))
+    assert n_test >= 1 and im.n_frames == rep["animation"]["frames"] > 1
+    assert tuple(rep["animation"]["size"]) == im.size and min(im.size) > 100
+    frames = []
+    for i in (0, im.n_frames - 1):
+        im.seek(i)
+        frames.append(np.asarray(im.convert("RGB"), np.int16))
+    assert (np.abs(frames[0] - frames[1]).max(-1) > 100).sum() > 20
+    assert "![animation](animation.gif)" in (run / "report.md").read_text()
+    assert rep["baseline_tuning"]["split"] == "val"          # tuned on validation, scored on test
     capsys.readouterr()
     assert main(args) == 2                              # the report is there: not overwritten
     assert "--force" in capsys.readouterr().err

@@ -174,12 +174,14 @@ def _write_mp4(frames, fps: float, tmp: str) -> None:
 
 
 def task_clips(clean, root, skeleton, model=None, *, predict_fn=None, window: int = 16,
-               seconds: float = 4.0, fps: float = 30.0, seed: int = 0) -> dict:
+               seconds: float = 4.0, fps: float = 30.0, seed: int = 0,
+               savgol: dict | None = None) -> dict:
     """The reports' animation material: the first `seconds` of one clean (N, J, 3, 3) sequence
     under the denoise and fill tasks -> {"rows": {task: {method: (F, J, 3)}}, "parents", "fps"}
     (methods: ANIMATION_METHODS; positions by forward kinematics, root at the origin). The model:
     a `SequenceModel`, or predict_fn + window as `evaluate_sequences` takes them; none: no
-    PoseBERT column."""
+    PoseBERT column. savgol: {task: {"window", "order"}}, the tuned Savitzky-Golay of each task
+    (`baseline_tuning.params_for`; default (9, 2))."""
     from posebert_jax.evaluation.evaluate import (DENOISE, FILL, evaluate_sequences,
                                                   positions_from_rotmats)
     n = max(int(round(seconds * fps)), 2)
@@ -189,9 +191,11 @@ def task_clips(clean, root, skeleton, model=None, *, predict_fn=None, window: in
     methods = ("input", "savgol") + (("posebert",) if has_model else ())
     rows = {}
     for task in (DENOISE, FILL):
+        sg = (savgol or {}).get(task.name) or {"window": 9, "order": 2}
         task = dataclasses.replace(task, seed=task.seed + seed)
         res = evaluate_sequences([clean], skeleton, task, model=model, predict_fn=predict_fn,
-                                 window=window, roots=[root],
+                                 window=window, roots=[root], savgol_window=sg["window"],
+                                 savgol_order=sg["order"],
                                  methods=methods, return_outputs=True, full_metrics=False)
         rows[task.name] = {"gt": positions_from_rotmats(res["gt"][0], skeleton),
                            **{m: positions_from_rotmats(res["outputs"][m][0], skeleton)

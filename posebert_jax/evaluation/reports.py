@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from posebert_jax.common.files import atomic_write
+from posebert_jax.evaluation.baseline_tuning import markdown_table as tuning_table
 from posebert_jax.evaluation.evaluate import format_table
 
 REPORT_FILES = ("report.json", "report.md", "drop_curve.png", "per_frame.png", "future.png",
@@ -167,6 +168,17 @@ def inbetween_table(rows, extra=()) -> str:
     return "\n".join(lines)
 
 
+def baseline_note(res: dict) -> str:
+    """The filters' tuned values (`baseline_tuning`), and a warning when the scored split is the
+    one they were tuned on (their numbers are then in-sample, flattering the baselines)."""
+    t = res["baseline_tuning"]
+    text = tuning_table(t)
+    if t.get("tuned") and t.get("split") == res.get("split"):
+        text += (f"\n\nThe scored split is the tuning split ({t['split']!r}): the filters' numbers "
+                 "here are in-sample.")
+    return text
+
+
 def markdown(res: dict, title: str = "PoseBERT evaluation") -> str:
     out = [f"# {title}", ""]
     meta = res.get("meta", {})
@@ -190,6 +202,8 @@ def markdown(res: dict, title: str = "PoseBERT evaluation") -> str:
         out += [f"| {k} | {'n/m' if v['met'] is None else ('yes' if v['met'] else 'no')} | "
                 f"{v['detail']} |" for k, v in g.items()]
         out.append("")
+    if "baseline_tuning" in res:
+        out += ["## Baselines", "", baseline_note(res), ""]
     tbl = {k: res[k] for k in ("denoise", "fill") if k in res}
     tbl.update({k: v for k, v in res.items() if k.endswith(("_denoise", "_fill")) and isinstance(v, dict)})
     if tbl:

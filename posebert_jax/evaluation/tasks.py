@@ -15,34 +15,42 @@
 * ``mpvpe``: with an SMPL(-like) body model file whose joints match the store's skeleton, the
   mean per-vertex error (mm, zero betas, root joint at the origin) of the denoise task.
 
+Savitzky-Golay and the median filter are tuned per error model (denoise, fill, each drop rate,
+the per-frame example) on the store's validation split first (`tune_baselines`,
+`evaluation.baseline_tuning`), and every task then scores them with those values.
+
 Every error is in mm on forward-kinematics joint positions with the root at the origin unless
 named otherwise. `run_tasks` runs a selection and returns one JSON-serialisable dict (plus plot
 material under "_plot", which `reports.write_report` draws and drops).
 """
 from __future__ import annotations
 
+import dataclasses
 import time
+from typing import Callable
 
 import numpy as np
 
 from posebert_jax.common.files import atomic_write
 from posebert_jax.data.masking import rotation_noise
-from posebert_jax.evaluation import baselines, metrics
-from posebert_jax.evaluation.evaluate import (DENOISE, FILL, SequenceModel, TaskSpec,
-                                              evaluate_sequences, positions_from_rotmats,
-                                              split_clips)
+from posebert_jax.evaluation.arguments import (  # the parser needs no JAX
+    FUTURE_HORIZONS, TASKS, add_evaluate_arguments)
+from posebert_jax.evaluation import baseline_tuning, baselines, metrics
+from posebert_jax.evaluation.baseline_tuning import params_for
+from posebert_jax.evaluation.evaluate import (DENOISE, FILL, METHODS, SequenceModel, TaskSpec,
+                                              evaluate_sequences, make_task_input,
+                                              positions_from_rotmats, split_clips)
 from posebert_jax.evaluation.inbetween import INBETWEEN_LENGTHS, inbetween
 from posebert_jax.maths.skeleton import Skeleton
 
 __all__ = ["TASKS", "drop_curve", "future", "mpvpe", "run_tasks", "merge_compared",
            "per_frame_example", "clip_windows", "quick_tasks", "add_evaluate_arguments",
-           "evaluate_command"]
+           "evaluate_command", "error_models", "tune_baselines", "score_task"]
 
-TASKS = ("denoise", "fill", "drop", "future", "inbetween", "mpvpe")
 DROP_RATES = tuple(round(0.1 * i, 1) for i in range(10))
 DROP_METHODS = ("nearest", "slerp", "savgol", "median", "posebert")
-FUTURE_HORIZONS = (5, 10, 15, 30)
 NOISE_STD = 0.05
+TUNE_SPLIT = "val"
 
 
 def _mpjpe_mm(pred_rot: np.ndarray, gt_pos: np.ndarray, skeleton: Skeleton) -> float:
@@ -55,19 +63,92 @@ def _mpjpe_mm(pred_rot: np.ndarray, gt_pos: np.ndarray, skeleton: Skeleton) -> f
 # frame-drop curve
 
 
+def drop_task(rate: float, noise_std: float = NOISE_STD, seed: int = 0) -> TaskSpec:
+    """The drop curve's error model at one rate (its name is the error model's)."""
+    return TaskSpec(f"drop{int(round(100 * rate))}", noise_std=noise_std, drop_fraction=float(rate),
+                    drop_mode="random", seed=seed)
+
+
+def example_task(noise_std: float = NOISE_STD, drop: float = 0.3, seed: int = 0) -> TaskSpec:
+    """The per-frame example's error model (noise and dropped frames together)."""
+    return TaskSpec("example", noise_std=noise_std, drop_fraction=drop, seed=seed)
+
+
+def error_models(tasks=TASKS, rates=DROP_RATES) -> dict[str, TaskSpec]:
+    """Every error model `run_tasks` scores the filters on, by name: denoise and fill (also the
+    animation's and MPVPE's), each drop rate of the drop curve, the per-frame example."""
+    specs = {"denoise": DENOISE, "fill": FILL}
+    if "drop" in tasks:
+        specs.update({t.name: t for t in map(drop_task, rates)})
+    specs["example"] = example_task()
+    return specs
+
+
+def tune_baselines(store, model: SequenceModel | None = None, *, tasks=TASKS, rates=DROP_RATES,
+                   split: str | None = TUNE_SPLIT,
+                   budget: int = baseline_tuning.TRIAL_BUDGET) -> dict:
+    """Savitzky-Golay and the median tuned per error model (`error_models`) on the store's
+    `split` (validation; `baseline_tuning.tune_on_store` refuses the test split), the sequences
+    placed in the model's frame first as the evaluation places them. A store without that split
+    gets the fixed defaults, and the result says why."""
+    if split is None or split not in store.splits or not store.split_sequences(split):
+        return baseline_tuning.untuned(f"{store.path} has no {split!r} split to tune on")
+
+    def perturb(task):
+        return lambda i, clean: make_task_input(clean, dataclasses.replace(task, seed=task.seed + i))
+    return baseline_tuning.tune_on_store(
+        store, {name: perturb(t) for name, t in error_models(tasks, rates).items()}, split=split,
+        place=None if model is None else model.place, budget=budget)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Filtered:
+    """A baseline run on `evaluate_sequences`' model path (the same placement, draws and metrics
+    as the model's column): how a median window other than its default is scored."""
+    fn: Callable
+    base: SequenceModel | None
+
+    def place(self, rotmats, root):
+        return (rotmats, root) if self.base is None else self.base.place(rotmats, root)
+
+    def run(self, noisy, root, mask):
+        return self.fn(noisy, mask)
+
+
+def score_task(sequences, skeleton: Skeleton, task: TaskSpec, *, model: SequenceModel | None,
+               roots=None, tuning: dict | None = None, methods=METHODS, name: str | None = None,
+               full_metrics: bool = True, **kw) -> dict:
+    """`evaluate_sequences` with the filters' tuned values for the error model `name` (default
+    task.name; see `error_models`) from `tuning` (`tune_baselines`' result; None: defaults)."""
+    name = name or task.name
+    sg, med = params_for(tuning, name, "savgol"), params_for(tuning, name, "median")
+    own_median = "median" in methods and med != baseline_tuning.DEFAULTS["median"]
+    res = evaluate_sequences(sequences, skeleton, task, model=model, roots=roots,
+                             methods=tuple(m for m in methods if not (own_median and m == "median")),
+                             savgol_window=sg["window"], savgol_order=sg["order"],
+                             full_metrics=full_metrics, **kw)
+    if own_median:
+        filt = _Filtered(lambda x, m: baselines.median_filter_baseline(x, m, window=med["window"]),
+                         model)
+        res["median"] = evaluate_sequences(sequences, skeleton, task, model=filt, roots=roots,
+                                           methods=("posebert",),
+                                           full_metrics=full_metrics)["posebert"]
+    return res
+
+
 def drop_curve(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=None,
                rates=DROP_RATES, noise_std: float = NOISE_STD, seed: int = 0,
-               progress: bool = False) -> list[dict]:
+               progress: bool = False, tuning: dict | None = None) -> list[dict]:
     """[{"rate", "nearest", "slerp", "savgol", "median", "posebert", "gain": {...}}, ...]:
     MPJPE (mm, every frame) per method at each drop rate of a noisy input; gain = relative
-    improvement over the nearest-filled input, (nearest - method) / nearest."""
+    improvement over the nearest-filled input, (nearest - method) / nearest. tuning: the
+    filters' values per rate (`tune_baselines`; None: the defaults)."""
     from tqdm.auto import tqdm
     out = []
     for r in tqdm(rates, desc="drop curve", unit="rate", disable=not progress, leave=False):
-        task = TaskSpec(f"drop{int(round(100 * r))}", noise_std=noise_std, drop_fraction=float(r),
-                        drop_mode="random", seed=seed)
-        res = evaluate_sequences(sequences, skeleton, task, model=model, roots=roots,
-                                 full_metrics=False)
+        task = drop_task(r, noise_std, seed)
+        res = score_task(sequences, skeleton, task, model=model, roots=roots, tuning=tuning,
+                         full_metrics=False)
         row = {"rate": float(r)}
         for m in DROP_METHODS:
             key = "input" if m == "nearest" else m
@@ -152,7 +233,8 @@ def future(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=
 
 
 def mpvpe(sequences, skeleton: Skeleton, model: SequenceModel | None, body_model_path, *,
-          roots=None, task: TaskSpec = DENOISE, methods=("input", "savgol", "posebert")) -> dict:
+          roots=None, task: TaskSpec = DENOISE, methods=("input", "savgol", "posebert"),
+          tuning: dict | None = None) -> dict:
     """Mean per-vertex position error (mm) of `task` on a body model's mesh (zero betas, root
     joint at the origin): {"input": mm, "savgol": mm, "posebert": mm, "vertices": V}.
     The body model must have the store skeleton's joint count (its joints in the same order)."""
@@ -164,8 +246,8 @@ def mpvpe(sequences, skeleton: Skeleton, model: SequenceModel | None, body_model
     if bm.num_joints != J:
         raise ValueError(f"{body_model_path}: the body model has {bm.num_joints} joints, the "
                          f"store's skeleton {J}; MPVPE needs the same joints")
-    res = evaluate_sequences(sequences, skeleton, task, model=model, roots=roots, methods=methods,
-                             return_outputs=True)
+    res = score_task(sequences, skeleton, task, model=model, roots=roots, methods=methods,
+                     tuning=tuning, return_outputs=True)
     betas = np.zeros((bm.num_betas,), np.float32)
     skin = jax.jit(lambda R: lbs(bm, betas, R))
 
@@ -190,7 +272,7 @@ def mpvpe(sequences, skeleton: Skeleton, model: SequenceModel | None, body_model
 
 def per_frame_example(clean, root, skeleton: Skeleton, model: SequenceModel | None, *,
                       frames: int = 180, noise_std: float = NOISE_STD, drop: float = 0.3,
-                      strip: int = 6, seed: int = 0) -> dict:
+                      strip: int = 6, seed: int = 0, tuning: dict | None = None) -> dict:
     """Material for the per-frame error plot and the skeleton strip: one test sequence (its
     first `frames`) with noise and dropped frames; per-frame MPJPE (mm) of each method, and
     FK positions (root at origin) of input / PoseBERT / ground truth at `strip` frames."""
@@ -198,9 +280,9 @@ def per_frame_example(clean, root, skeleton: Skeleton, model: SequenceModel | No
     root = np.asarray(root[:frames], np.float32)
     if model is not None:
         clean, root = model.place(clean, root)
-    task = TaskSpec("example", noise_std=noise_std, drop_fraction=drop, seed=seed)
-    res = evaluate_sequences([clean], skeleton, task, model=model, roots=[root],
-                             methods=("input", "slerp", "savgol", "posebert"), return_outputs=True)
+    task = example_task(noise_std, drop, seed)
+    res = score_task([clean], skeleton, task, model=model, roots=[root], tuning=tuning,
+                     methods=("input", "slerp", "savgol", "posebert"), return_outputs=True)
     gt_pos = positions_from_rotmats(clean, skeleton)
     pos = {m: positions_from_rotmats(v[0], skeleton) for m, v in res["outputs"].items()}
     err = {m: (1000.0 * metrics.mpjpe(p, gt_pos, reduce=False)).tolist() for m, p in pos.items()}
@@ -218,9 +300,15 @@ def per_frame_example(clean, root, skeleton: Skeleton, model: SequenceModel | No
 def run_tasks(model: SequenceModel | None, store, *, tasks=TASKS, split: str = "test",
               train_split: str = "train", body_model=None, observed: int = 15,
               horizons=FUTURE_HORIZONS, rates=DROP_RATES, lengths=INBETWEEN_LENGTHS,
-              forward_axis=(0.0, 1.0, 0.0), log=print, progress: bool = False) -> dict:
+              forward_axis=(0.0, 1.0, 0.0), log=print, progress: bool = False,
+              tuning: dict | None = None, tune_split: str | None = TUNE_SPLIT,
+              animation: bool = True) -> dict:
     """Runs `tasks` (names from TASKS) on a store's `split` -> one report dict (JSON-ready but
-    for "_plot"). mpvpe runs only with a body model file."""
+    for "_plot"). mpvpe runs only with a body model file.
+
+    tuning: the filters' values (`tune_baselines`' result, e.g. shared by compared models);
+    None: tuned here on `tune_split` (validation) first; under "baseline_tuning" in the result.
+    animation: add the report's animation material (`_plot["animation"]`, both tasks)."""
     unknown = sorted(set(tasks) - set(TASKS))
     if unknown:
         raise ValueError(f"tasks: unknown task(s) {unknown}; known: {', '.join(TASKS)}")
@@ -242,13 +330,19 @@ def run_tasks(model: SequenceModel | None, store, *, tasks=TASKS, split: str = "
         timings[name] = round(time.perf_counter() - t0, 2)
         return r
 
+    if tuning is None:
+        tuning = timed("baseline tuning", lambda: tune_baselines(store, model, tasks=tasks,
+                                                                 rates=rates, split=tune_split))
+    out["baseline_tuning"] = tuning
     if "denoise" in tasks:
-        out["denoise"] = timed("denoise", lambda: evaluate_sequences(seqs, sk, DENOISE, model=model, roots=roots))
+        out["denoise"] = timed("denoise", lambda: score_task(seqs, sk, DENOISE, model=model,
+                                                             roots=roots, tuning=tuning))
     if "fill" in tasks:
-        out["fill"] = timed("fill", lambda: evaluate_sequences(seqs, sk, FILL, model=model, roots=roots))
+        out["fill"] = timed("fill", lambda: score_task(seqs, sk, FILL, model=model, roots=roots,
+                                                       tuning=tuning))
     if "drop" in tasks:
         out["drop_curve"] = timed("drop", lambda: drop_curve(seqs, sk, model, roots=roots, rates=rates,
-                                                        progress=progress))
+                                                        progress=progress, tuning=tuning))
     if "future" in tasks:
         longest = max(len(s) for s in seqs)
         hs = tuple(h for h in horizons if observed + h <= longest)
@@ -265,8 +359,14 @@ def run_tasks(model: SequenceModel | None, store, *, tasks=TASKS, split: str = "
         out["inbetween"] = ib["rows"]
         out["inbetween_info"] = {k: v for k, v in ib.items() if k != "rows"}
     if "mpvpe" in tasks and body_model is not None:
-        out["mpvpe"] = timed("mpvpe", lambda: mpvpe(seqs, sk, model, body_model, roots=roots))
-    out["_plot"] = per_frame_example(seqs[0], roots[0], sk, model)
+        out["mpvpe"] = timed("mpvpe", lambda: mpvpe(seqs, sk, model, body_model, roots=roots,
+                                                    tuning=tuning))
+    out["_plot"] = per_frame_example(seqs[0], roots[0], sk, model, tuning=tuning)
+    if animation:
+        from posebert_jax.evaluation.animation import task_clips
+        out["_plot"]["animation"] = timed("animation", lambda: task_clips(
+            seqs[0], roots[0], sk, model,
+            savgol={t: params_for(tuning, t, "savgol") for t in ("denoise", "fill")}))
     out["seconds"] = timings
     return out
 
@@ -337,34 +437,6 @@ def _leaves(x) -> np.ndarray:
 # the `evaluate` sub-command
 
 
-def add_evaluate_arguments(p) -> None:
-    """The `posebert-jax evaluate` options (argparse parser `p`)."""
-    p.add_argument("--workdir", required=True, help="a trained run folder")
-    p.add_argument("--task", nargs="+", default=["all"], choices=("all",) + TASKS,
-                   help="tasks to run (default: all; mpvpe needs --body-model)")
-    p.add_argument("--store", default=None, help="store to evaluate on (default: the run's)")
-    p.add_argument("--splits", nargs="+", default=["test"],
-                   help="splits for denoise / fill (the other tasks use the first; default: "
-                        "%(default)s)")
-    p.add_argument("--train-split", default="train",
-                   help="split whose windows give L2P's normalisation (default: %(default)s)")
-    p.add_argument("--last", action="store_true", help="use the last checkpoint, not best/")
-    p.add_argument("--body-model", default=None, help="SMPL-like .pkl/.npz for MPVPE")
-    p.add_argument("--observed", type=int, default=15,
-                   help="observed frames for future prediction (default: %(default)s)")
-    p.add_argument("--horizons", type=int, nargs="+", default=list(FUTURE_HORIZONS),
-                   help="future horizons in frames (default: %(default)s)")
-    p.add_argument("--compare", nargs="+", default=[], metavar="[LABEL=]RUN",
-                   help="other trained run folders (e.g. a model.arch=bigru run) evaluated on "
-                        "the same store, split and draws; each becomes a column beside PoseBERT "
-                        "in every table and plot (LABEL default: the run's arch if not posebert, "
-                        "else its folder name)")
-    p.add_argument("--out", default=None, help="report folder (default: the work dir)")
-    p.add_argument("--no-report", action="store_true", help="print the tables, write no report")
-    p.add_argument("--force", action="store_true", help="replace an existing report")
-    p.add_argument("--json", default=None, help="also write the results to this JSON file")
-
-
 def evaluate_command(args) -> int:
     """Body of `posebert-jax evaluate`: load the run, run the tasks, print, write the report."""
     import json
@@ -407,11 +479,14 @@ def evaluate_command(args) -> int:
             label = arch if arch != "posebert" and arch not in used else _safe_label(Path(path).name)
         used.add(label)
         others.append((label, path, other))
+    # tuned once (validation), the same values for every compared model: same baselines
+    print(f"[evaluate] tuning the baselines on the {TUNE_SPLIT!r} split ...")
+    run["tuning"] = tune_baselines(store, model, tasks=tasks)
     res = run_tasks(model, store, progress=True, **run)
     for label, path, other in others:
         print(f"[evaluate] compared model {label!r}: {path}")
-        merge_compared(res, run_tasks(other, store, log=lambda s: None, **run), label,
-                       source=str(path))
+        merge_compared(res, run_tasks(other, store, log=lambda s: None, animation=False, **run),
+                       label, source=str(path))
     for split in [first] + more:  # denoise / fill of every split under "<split>_<task>"
         for name, spec in (("denoise", DENOISE), ("fill", FILL)):
             if name not in tasks:
@@ -420,8 +495,8 @@ def evaluate_command(args) -> int:
                 res[f"{split}_{name}"] = res.pop(name)
                 continue
             seqs, roots = split_clips(store, split)
-            res[f"{split}_{name}"] = r = evaluate_sequences(seqs, store.skeleton, spec,
-                                                            model=model, roots=roots)
+            res[f"{split}_{name}"] = r = score_task(seqs, store.skeleton, spec, model=model,
+                                                    roots=roots, tuning=run["tuning"])
             for label, _, other in others:
                 r[label] = evaluate_sequences(seqs, store.skeleton, spec, model=other,
                                               roots=roots, methods=("posebert",))["posebert"]
@@ -462,7 +537,7 @@ def _compare_spec(spec: str):
 
 
 def quick_tasks(model: SequenceModel, store, *, split: str = "test", train_split: str = "train",
-                log=lambda s: None) -> dict:
+                log=lambda s: None, tuning: dict | None = None) -> dict:
     """The drop curve, future prediction and in-betweening at sizes that fit `model`'s window
     (observed = min(15, T/2) frames, horizons that fit; in-betweening lengths with
     10 + n + 1 <= T measured, the others reported as not measurable): a few seconds on a CPU,
@@ -471,6 +546,7 @@ def quick_tasks(model: SequenceModel, store, *, split: str = "test", train_split
     observed = min(15, T // 2)
     horizons = sorted({h for h in (1, 5, 10, 15, 30) if observed + h <= T} | {T - observed})
     res = run_tasks(model, store, tasks=("drop", "future", "inbetween"), split=split,
-                    train_split=train_split, observed=observed, horizons=horizons, log=log)
+                    train_split=train_split, observed=observed, horizons=horizons, log=log,
+                    tuning=tuning, animation=False)
     res.pop("_plot", None)
     return res
