@@ -31,7 +31,7 @@ from posebert_jax.training.train import load_trained, train_and_evaluate
 # curve depends on the model and data code, so the fixture checks rather than assumes it).
 RUN = ["train.steps=30", "train.eval_every=2", "train.log_every=3", "ckpt.every=4", "ckpt.keep=2",
        "train.early_stop_patience=3"]
-LRS = ("3e-2", "1e-2", "5e-2", "2e-2", "7e-3")
+LRS = ("1e-1", "3e-2", "1e-2", "5e-2", "2e-2", "7e-3")
 
 # files_mod.atomic_write: every JSON file (run.json, config.json, MANIFEST.json) via write_json;
 # workdir_mod.atomic_write: the metrics.jsonl rewrite of a resume.

@@ -31,7 +31,8 @@ from posebert_jax.data import pipeline as data_lib
 from posebert_jax.training import device_draws as dd
 from posebert_jax.training import row_maths as rm
 
-__all__ = ["DeviceFeed", "STORE_ARRAYS", "feed_kind", "DEVICE_STORE_MAX_BYTES", "fused_step", "bind", "describe"]
+__all__ = ["DeviceFeed", "STORE_ARRAYS", "feed_kind", "DEVICE_STORE_MAX_BYTES", "PrefetchedBatches",
+           "batch_fn", "fused_step", "bind", "describe"]
 
 STORE_ARRAYS = ("rot6d", "root")  # the store's frames; the other arrays index its windows
 DEVICE_STORE_MAX_BYTES = 2 << 30  # "auto" keeps larger stores on the host
@@ -96,8 +97,11 @@ class DeviceFeed:
         """Equal for two feeds whose batch functions are the same program (the same draws and
         maths; their windows may differ): what lets a vmapped sweep build its members' batches
         with one vmapped function."""
+        sp = self.mirror_spec if self.can_mirror else None
+        mirror = None if sp is None else tuple(np.asarray(a).tobytes() for a in (
+            sp.perm, sp.rest_sign, sp.world_sign))
         return (self.T, self.J, self.frame_step, self.aug, self.mask_cfg, self.up,
-                self.can_mirror, self.root_offset.tobytes())
+                self.can_mirror, mirror, self.root_offset.tobytes())
 
     def device_arrays(self) -> dict:
         """`arrays` as device arrays (one transfer of the store; keep the result)."""
@@ -168,44 +172,51 @@ class DeviceFeed:
     # ------------------------------------------------------------------------------ apply
     def clean(self, d: dict):
         """The augmented clean motion, as `pipeline.BatchTransform.clean`: (9 rotation rows of
-        shape (B T J,) (`row_maths`; frame-major, joint minor), root (B, T, 3))."""
+        shape (B T J,) (`row_maths`; frame-major, joint minor), root (B, T, 3)).
+
+        Mirror and yaw act on the 6D source frames, before 6D -> matrix and slerp, as
+        elementwise maps that XLA fuses into that one pass (no pass of their own over the
+        batch): mirroring conjugates every rotation by diagonal reflections, which Gram-Schmidt
+        and slerp commute with (so do both columns' entries' signs), and reads the joints in
+        swapped order; yaw left-multiplies the root rotation, which they commute with too."""
         x0, x1 = d["rot6d_0"], d["rot6d_1"]              # (6, B, T, J) component-major
         B, T, J = x0.shape[1:]
         N = B * T * J
+        tr = d["root"]
+        off = jnp.asarray(self.root_offset)
+        jnt = jnp.arange(J)
+        if self.can_mirror:
+            sp = self.mirror_spec
+            rs, ws = np.asarray(sp.rest_sign, np.float32), np.asarray(sp.world_sign, np.float32)
+            flip = d["mirror"] > 0                                                  # (B,)
+            jidx = jnp.where(flip[:, None], jnp.asarray(sp.perm)[None], jnt[None])  # (B, J)
+            # sign of 6D entry c = (row i, column j) of joint k: M_r R M_r, M_w R M_r at the root
+            sign = np.stack([np.where(np.arange(J) == 0, ws[c // 2], rs[c // 2]) * rs[c % 2]
+                             for c in range(6)]).astype(np.float32)               # (6, J)
+            s6 = jnp.where(flip[None, :, None, None], jnp.asarray(sign)[:, None, None, :], 1.0)
+            take = jidx[None, :, None, :]
+            x0 = jnp.take_along_axis(x0, jnp.broadcast_to(take, x0.shape), axis=-1) * s6
+            x1 = jnp.take_along_axis(x1, jnp.broadcast_to(take, x1.shape), axis=-1) * s6
+            tr = jnp.where(flip[:, None, None], (tr + off) * ws - off, tr)
+        if self.aug.yaw:
+            Q = _axis_rotmat(d["yaw"], self.up)                                   # (B, 3, 3)
+            root = (jnt == 0)[None, None, None, :]
+
+            def turn(x):  # Q @ each 6D column of joint 0; the other joints as they are
+                q = Q[:, :, :, None, None]                                         # (B,3,3,1,1)
+                cols = [[q[:, i, 0] * x[0 + j] + q[:, i, 1] * x[2 + j] + q[:, i, 2] * x[4 + j]
+                         for j in range(2)] for i in range(3)]
+                return jnp.where(root, jnp.stack([cols[c // 2][c % 2] for c in range(6)]), x)
+            x0, x1 = turn(x0), turn(x1)
+            pivot = (tr[:, 0] + off).at[:, self.up].set(0.0)
+            dlt = pivot - jnp.einsum("bij,bj->bi", Q, pivot, precision=_HIGHEST)
+            tr = jnp.einsum("bij,btj->bti", Q, tr + off, precision=_HIGHEST) + dlt[:, None] - off
         # flat rows: XLA:CPU vectorises 1-D loops; a broadcast inside a (B, T, J) fusion does
         # not (measured 0.96 ms against 4.6 ms for this slerp)
         w = jnp.repeat(d["w"].reshape(-1), J)
         R0 = rm.from_sixd(x0.reshape(6, N).T)
         R = rm.slerp(R0, rm.from_sixd(x1.reshape(6, N).T), w)
         R = tuple(jnp.where(w > 0, r, r0) for r, r0 in zip(R, R0))
-        # stored once: else XLA fuses the slerp into every consumer below and recomputes it
-        R = jax.lax.optimization_barrier(R)
-        tr = d["root"]
-        off = jnp.asarray(self.root_offset)
-        if self.can_mirror:
-            sp = self.mirror_spec
-            rs, ws = np.asarray(sp.rest_sign, np.float32), np.asarray(sp.world_sign, np.float32)
-            perm = np.asarray(sp.perm)
-            flip = jnp.repeat(d["mirror"] > 0, T * J)
-            mirrored = []
-            for k in range(9):
-                i, j = divmod(k, 3)
-                sign = np.full(J, rs[i] * rs[j], np.float32)
-                sign[0] = ws[i] * rs[j]  # the root: M_w R M_r
-                m = (R[k].reshape(B * T, J)[:, perm] * sign).reshape(N)
-                mirrored.append(jnp.where(flip, m, R[k]))
-            R = jax.lax.optimization_barrier(tuple(mirrored))
-            tr = jnp.where((d["mirror"] > 0)[:, None, None], (tr + off) * ws - off, tr)
-        if self.aug.yaw:
-            Q = _axis_rotmat(d["yaw"], self.up)                                   # (B, 3, 3)
-            pivot = (tr[:, 0] + off).at[:, self.up].set(0.0)
-            dlt = pivot - jnp.einsum("bij,bj->bi", Q, pivot, precision=_HIGHEST)
-            q = tuple(jnp.repeat(Q[:, i, j], T) for i in range(3) for j in range(3))  # (B T,)
-            grid = tuple(r.reshape(B * T, J) for r in R)
-            root_rows = rm.matmul(q, tuple(g[:, 0] for g in grid))
-            R = tuple(jnp.concatenate([n[:, None], g[:, 1:]], 1).reshape(N)
-                      for g, n in zip(grid, root_rows))
-            tr = jnp.einsum("bij,btj->bti", Q, tr + off, precision=_HIGHEST) + dlt[:, None] - off
         return R, tr
 
     def apply(self, d: dict) -> dict:
@@ -237,6 +248,54 @@ def _axis_rotmat(angle, axis: int):
     R = jnp.zeros((*angle.shape, 3, 3), jnp.float32).at[..., axis, axis].set(1.0)
     R = R.at[..., i, i].set(c).at[..., j, j].set(c)
     return R.at[..., i, j].set(-s).at[..., j, i].set(s)
+
+
+class PrefetchedBatches:
+    """The loop's batch iterator on the device feed: each `next` returns the device batch of
+    the next window batch of `windows` (a grain iterator) and first dispatches the batch after
+    it, so the device computes that one while the step trains on this one (measured on a 2-core
+    CPU, `lafan` B=32: +2 ms over the step alone, against +4-5 ms with the batch built inside
+    the step's program). The batch function is one program throughout, so a resumed run gets
+    bit-identical batches.
+
+    get_state / set_state are the window iterator's, at the batch last returned (not the one
+    prefetched), as a checkpoint needs them."""
+
+    def __init__(self, windows, make_batch, put=lambda w: w):
+        self._it, self._make, self._put = windows, make_batch, put
+        self._ahead = None  # (batch dispatched ahead, the iterator state after its windows)
+        self._state = windows.get_state()
+
+    def _dispatch(self):
+        batch = self._make(self._put(next(self._it)))
+        return batch, self._it.get_state()
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict:
+        batch, self._state = self._ahead if self._ahead is not None else self._dispatch()
+        self._ahead = self._dispatch()
+        return batch
+
+    def get_state(self):
+        return self._state
+
+    def set_state(self, state) -> None:
+        self._it.set_state(state)
+        self._ahead, self._state = None, state
+
+
+def batch_fn(feed: DeviceFeed, arrays: dict, data_key):
+    """jit of windows -> `feed.batch(arrays, windows, data_key)`, the store and key bound as
+    arguments (not as constants of the program)."""
+    from posebert_jax.training.exported import PersistentJit
+
+    def batch(arrays, windows, key_data):  # raw key data: a plain array `jax.export` can take
+        return feed.batch(arrays, windows, jax.random.wrap_key_data(key_data))
+    f = PersistentJit(batch, static=feed.draw_signature(), name="device_batch")
+    key_data = jax.random.key_data(data_key)
+    return lambda windows: f(arrays, windows, key_data)
 
 
 def bind(fused, arrays: dict, data_key):

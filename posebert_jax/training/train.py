@@ -33,6 +33,7 @@ from posebert_jax.models.build import build_model
 from posebert_jax.training import device_batches, parallel
 from posebert_jax.training.checkpoint import CheckpointError, RunCheckpointer
 from posebert_jax.training.loop import RunBook, run_loop
+from posebert_jax.training.exported import PersistentJit
 from posebert_jax.training.precision import resolve_precision
 from posebert_jax.training.step import (LossSettings, TrainState, eval_step, make_optimizer,
                                         predict, train_step)
@@ -67,7 +68,10 @@ class Trainer:
         # batch maths by `device_batches.fused_step`
         self.step_fn = partial(train_step, self.graphdef, self.tx, self.loss,
                                base_key=self.base_key)
-        self.train_step = jax.jit(self.step_fn, donate_argnums=(0, 1))
+        # traced once per config and code version, then loaded by every later process
+        # (`exported`): a warm start skips tracing the step
+        self.train_step = PersistentJit(self.step_fn, static=(to_dict(cfg), model_cfg, skeleton),
+                                        donate_argnums=(0, 1), name="train_step")
         self.eval_step = jax.jit(partial(eval_step, self.graphdef, self.loss))
         self._eval_all = jax.jit(lambda params, stacked: jax.lax.map(
             partial(eval_step, self.graphdef, self.loss, params), stacked))
@@ -156,12 +160,10 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
     feed = device_batches.DeviceFeed.for_config(cfg, store)
     if feed is None:  # the host pipeline computes every batch
         ds = data_lib.make_train_dataset(cfg, store, **dp.stream_kwargs())
-        step_fn = trainer.train_step
-    else:  # the host sends window indices; the batch is built inside the jitted step
+    else:  # the host sends window indices; the device builds each batch one step ahead
         ds = feed.stream(**dp.stream_kwargs())
-        step_fn = device_batches.bind(device_batches.fused_step(trainer.step_fn, feed),
-                                      dp.replicate(feed.device_arrays()),
-                                      feed.data_key(cfg.train.seed))
+        make_batch = device_batches.batch_fn(feed, dp.replicate(feed.device_arrays()),
+                                             feed.data_key(cfg.train.seed))
     val_batches = [dp.put_batch(b, same_on_every_process=True)
                    for b in (make_val_batches(cfg, store) if cfg.train.eval_every else [])]
     fingerprint = store_fingerprint(store)
@@ -169,14 +171,18 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, *, store: MotionStore |
     refuse_linked_run_files(workdir)
     with parallel.on_primary(WorkdirLock(workdir)):  # several processes: process 0 holds it
         data_iter = iter(ds)
+        if feed is None:
+            next_batch = lambda: dp.put_batch(next(data_iter))  # noqa: E731 - this process's rows
+        else:
+            data_iter = device_batches.PrefetchedBatches(data_iter, make_batch, dp.put_batch)
+            next_batch = data_iter.__next__
         book = RunBook(cfg, workdir, trainer, data_iter, val_batches,
                        store_fingerprint=fingerprint, accept_store_change=accept_store_change,
                        skeleton=store.skeleton)
         state = book.open()
         params, opt_state = dp.replicate((state.params, state.opt_state))  # on every device
         params, opt_state, seconds, start_step = run_loop(
-            [book], params, opt_state, step_fn,
-            lambda: dp.put_batch(next(data_iter)),  # this process's rows, sharded over devices
+            [book], params, opt_state, trainer.train_step, next_batch,  # sharded over devices
             member=None, record=dict(dp.describe(), **device_batches.describe(feed)),
             stop_on_nonfinite=False, progress=progress,
             desc="train", show_losses=True)
