@@ -262,8 +262,10 @@ def test_gpu_check_script_runs_in_cpu_smoke_mode(tmp_path):
                         str(out)], cwd=tmp_path, env=env, capture_output=True, text=True,
                        timeout=600)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
-    for line in ("step tiny B4xT8 fp32:", "step tiny B4xT8 bf16:", "loop tiny B4xT8 fp32:",
-                 "data path tiny B4xT8:", "of the", "steps/s against the step's"):
+    for line in ("step tiny B4xT8 fp32:", "step tiny B4xT8 bf16:",
+                 "loop tiny B4xT8 fp32 (device feed):", "on the host pipeline",
+                 "data path tiny B4xT8, device feed, host side", "data path tiny B4xT8, host "
+                 "pipeline:", "of the", "steps/s against the step's"):
         assert line in p.stdout, (line, p.stdout)
     doc = json.loads(out.read_text())
     assert doc["smoke"] is True and set(doc["steps"]) == {"fp32", "bf16"}
@@ -272,3 +274,4 @@ def test_gpu_check_script_runs_in_cpu_smoke_mode(tmp_path):
         assert r["jax_fraction_of_peak"] == pytest.approx(
             r["jax_gflops"] / r["peak_gflops_used"], rel=1e-2, abs=6e-4)
     assert doc["data_windows_per_s"] > 0 and doc["step_consumes_windows_per_s"] > 0
+    assert doc["host_pipeline_windows_per_s"] > 0 and doc["loop"]["jax_feed"] == "device"

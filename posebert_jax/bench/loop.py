@@ -107,7 +107,7 @@ def loop_case(preset: str, B: int, T: int, *, steps: int = 20, warmup: int = 3,
     from posebert_jax.data.derived import resolve_model_config
     from posebert_jax.data.pipeline import make_train_dataset
     from posebert_jax.data.store import MotionStore
-    from posebert_jax.training.device_batches import DeviceFeed, bind, fused_step
+    from posebert_jax.training.device_batches import DeviceFeed, PrefetchedBatches, batch_fn
     from posebert_jax.training.train import Trainer, to_device
     with tempfile.TemporaryDirectory() as tmp:
         cfg = bench_config(preset, T, "fp32")
@@ -143,17 +143,13 @@ def loop_case(preset: str, B: int, T: int, *, steps: int = 20, warmup: int = 3,
         rec["jax_feed"] = "device" if feed is not None else "host"
         if feed is None:  # the loop `train` runs: the host pipeline
             rec["jax_loop"] = rec["jax_host_loop"]
-        else:  # the loop `train` runs: window indices in, the batch built in the jitted step
-            fused = bind(fused_step(trainer.step_fn, feed), feed.device_arrays(),
-                         feed.data_key(seed))
-            windows = iter(feed.stream(batch_size=B, seed=seed))
+        else:  # the loop `train` runs: window indices in, each batch built one step ahead
+            batches = PrefetchedBatches(iter(feed.stream(batch_size=B, seed=seed)),
+                                        batch_fn(feed, feed.device_arrays(), feed.data_key(seed)),
+                                        to_device)
 
             def fed_step():
-                carry["p"], carry["o"], m = fused(carry["p"], carry["o"],
-                                                  to_device(next(windows)),
-                                                  jnp.asarray(carry["i"]))
-                carry["i"] += 1
-                return m
+                return jax_step(next(batches))
             for _ in range(warmup):
                 fed_step()
             rec["jax_loop"] = _summary(_time_rounds(fed_step, steps, round_steps, sync))

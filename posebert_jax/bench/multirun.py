@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from posebert_jax.training.device_batches import DeviceFeed, bind, fused_step
-from posebert_jax.training.multirun import (fed_arrays, make_vmapped_step, member_hparams, stack,
+from posebert_jax.training.device_batches import DeviceFeed, PrefetchedBatches, batch_fn
+from posebert_jax.training.multirun import (GroupBatches, make_vmapped_step, member_hparams, stack,
                                             stack_host_batches)
 
 
@@ -58,11 +58,11 @@ def bench(config: str = "lafan", k: int = 8, steps: int = 20, rounds: int = 3,
     lone = trainers[0]
     feeds = [DeviceFeed.for_config(c, store) for c in cfgs]
     fed = all(f is not None for f in feeds)  # "with_data" times the loops `train` runs
-    if fed:
-        lone_fed = bind(fused_step(lone.step_fn, feeds[0]), feeds[0].device_arrays(),
-                        feeds[0].data_key(cfgs[0].train.seed))
-        windows = [iter(f.stream()) for f in feeds]
-        fed_in = fed_arrays(feeds, cfgs)
+    if fed:  # the loops' own batch iterators: each batch built one step ahead on the device
+        lone_batches = PrefetchedBatches(iter(feeds[0].stream()), batch_fn(
+            feeds[0], feeds[0].device_arrays(), feeds[0].data_key(cfgs[0].train.seed)),
+            to_device)
+        group = GroupBatches([iter(f.stream()) for f in feeds], feeds, cfgs)
     keys = jnp.stack([t.base_key for t in trainers])
     hp = member_hparams(cfgs)
     b1 = to_device(next(iters[0]))
@@ -82,9 +82,6 @@ def bench(config: str = "lafan", k: int = 8, steps: int = 20, rounds: int = 3,
         c = f.lower(*state[name], bk, jnp.asarray(0), keys, hp).compile()
         info[name] = {"flops_per_step": _flops(c), "compile_s": time.perf_counter() - t0}
         progs[name] = f
-        if fed:
-            progs[name + "_fed"] = make_vmapped_step(lone, None if w is None or w >= k else w,
-                                                     feeds=feeds)
 
     def run(name, n, fresh):
         p, o = state[name]
@@ -92,14 +89,12 @@ def bench(config: str = "lafan", k: int = 8, steps: int = 20, rounds: int = 3,
         for i in range(n):
             s = jnp.asarray(i)
             if name == "lone" and fresh and fed:
-                p, o, m = lone_fed(p, o, to_device(next(windows[0])), s)
+                p, o, m = lone.train_step(p, o, next(lone_batches), s)
             elif name == "lone":
                 b = to_device(next(iters[0])) if fresh else b1
                 p, o, m = lone.train_step(p, o, b, s)
             elif fresh and fed:
-                w = stack_host_batches([next(it) for it in windows])
-                p, o, m = progs[name + "_fed"](p, o, fed_in[0], fed_in[1], w, s, fed_in[2],
-                                               keys, hp)
+                p, o, m = progs[name](p, o, next(group), s, keys, hp)
             else:
                 b = stack_host_batches([next(it) for it in iters]) if fresh else bk
                 p, o, m = progs[name](p, o, b, s, keys, hp)

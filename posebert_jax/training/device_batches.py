@@ -1,16 +1,17 @@
-"""The training batch built inside the jitted program: the host sends window indices only.
+"""The training batch built on the device: the host sends window indices only.
 
     feed = DeviceFeed.for_config(cfg, store)        # None: this config needs the host pipeline
-    stream = feed.stream(batch_size=32, seed=0)     # grain: {"window", "position"} index batches
-    arrays = jax.device_put(feed.arrays)            # the store, once, on the device
-    batch = feed.batch(arrays, next(it), feed.data_key(seed))   # jittable; `pipeline.BATCH_KEYS`
+    make = batch_fn(feed, feed.device_arrays(), feed.data_key(seed))   # jitted, kept on disk
+    batches = PrefetchedBatches(iter(feed.stream(batch_size=32, seed=0)), make)
+    batch = next(batches)   # `pipeline.BATCH_KEYS`; the next one is already being computed
 
 Why: the host pipeline (`data.pipeline`, NumPy) costs milliseconds of Python per batch, which
 would hold back any accelerator and scales with the members of a vmapped sweep; an index batch
-costs microseconds. grain still decides which windows come in which order, and its iterator
-state still goes into every checkpoint; every random draw comes from the window's own key,
-fold_in(data key, its position in the stream) (`device_draws`), so the batches do not depend on
-the number of processes or devices, and a resumed run sees the same batches.
+costs microseconds. The batch program runs one step ahead of the step, so on a CPU it overlaps
+with the step's own work. grain still decides which windows come in which order, and its
+iterator state still goes into every checkpoint; every random draw comes from the window's own
+key, fold_in(data key, its position in the stream) (`device_draws`), so the batches do not
+depend on the number of processes or devices, and a resumed run sees the same batches.
 
 What it computes is `pipeline.TrainBatch`'s, for the "rotations" representation without the
 camera variant: time-warp (slerp), reversal, mirror, yaw -> clean targets; R @ exp(eps) -> noisy;
@@ -32,7 +33,7 @@ from posebert_jax.training import device_draws as dd
 from posebert_jax.training import row_maths as rm
 
 __all__ = ["DeviceFeed", "STORE_ARRAYS", "feed_kind", "DEVICE_STORE_MAX_BYTES", "PrefetchedBatches",
-           "batch_fn", "fused_step", "bind", "describe"]
+           "batch_fn", "describe"]
 
 STORE_ARRAYS = ("rot6d", "root")  # the store's frames; the other arrays index its windows
 DEVICE_STORE_MAX_BYTES = 2 << 30  # "auto" keeps larger stores on the host
@@ -296,26 +297,6 @@ def batch_fn(feed: DeviceFeed, arrays: dict, data_key):
     f = PersistentJit(batch, static=feed.draw_signature(), name="device_batch")
     key_data = jax.random.key_data(data_key)
     return lambda windows: f(arrays, windows, key_data)
-
-
-def bind(fused, arrays: dict, data_key):
-    """(params, opt_state, windows, step, *rest) -> fused(params, opt_state, arrays, windows,
-    step, data_key, *rest): the loop's step function (`loop.run_loop`)."""
-    def step(params, opt_state, windows, step, *rest):
-        return fused(params, opt_state, arrays, windows, step, data_key, *rest)
-    return step
-
-
-def fused_step(step_fn, feed: DeviceFeed, *, vmapped: bool = False):
-    """jit of (params, opt_state, arrays, windows, step, data_key, *rest) -> step_fn(params,
-    opt_state, feed.batch(arrays, windows, data_key), step, *rest): the batch and the step in
-    one program (params and optimizer state donated). vmapped: windows and data_key carry a
-    leading member axis (a vmapped sweep: each member's batch from its own stream)."""
-    def run(params, opt_state, arrays, windows, step, data_key, *rest):
-        make = lambda w, k: feed.batch(arrays, w, k)  # noqa: E731
-        batch = jax.vmap(make)(windows, data_key) if vmapped else make(windows, data_key)
-        return step_fn(params, opt_state, batch, step, *rest)
-    return jax.jit(run, donate_argnums=(0, 1))
 
 
 def describe(feed: DeviceFeed | None) -> dict[str, Any]:

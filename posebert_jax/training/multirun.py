@@ -83,7 +83,7 @@ def _scaled(tx: optax.GradientTransformation, scale) -> optax.GradientTransforma
     return optax.GradientTransformation(tx.init, update)
 
 
-def make_vmapped_step(trainer, width: int | None = None, feeds: list | None = None):
+def make_vmapped_step(trainer, width: int | None = None):
     """jit(vmap(train_step)): (params[K], opt_state[K], batch[K], step, keys[K], hp[K]) ->
     (params[K], opt_state[K], metrics[K]) for members sharing `trainer`'s graph, optimizer and
     loss; hp = {"lr_scale", "masked_weight", "translation_weight"} (K,) float32 arrays
@@ -91,10 +91,7 @@ def make_vmapped_step(trainer, width: int | None = None, feeds: list | None = No
 
     width: members per vmapped chain (None = all K in one vmap). With width < K the program holds
     ceil(K / width) independent vmapped chains, which XLA:CPU's thunk executor may run side by
-    side on several cores (`python -m posebert_jax.bench.multirun` times them); same maths.
-    feeds: the members' `device_batches.DeviceFeed`s: the program then takes (params, opt_state,
-    store, tables[K], windows[K], step, data_keys[K], keys, hp) and builds each member's batch
-    itself (`_fed`)."""
+    side on several cores (`python -m posebert_jax.bench.multirun` times them); same maths."""
     graphdef, tx, loss = trainer.graphdef, trainer.tx, trainer.loss
 
     def member(params, opt_state, batch, step, key, hp):
@@ -104,8 +101,6 @@ def make_vmapped_step(trainer, width: int | None = None, feeds: list | None = No
                           batch, step, key)
 
     vm = jax.vmap(member, in_axes=(0, 0, 0, None, 0, 0))
-    if feeds is not None:
-        return _fed(vm if width is None else _chains(vm, width), feeds)
     if width is None:
         return jax.jit(vm, donate_argnums=(0, 1))
     return jax.jit(_chains(vm, width), donate_argnums=(0, 1))
@@ -129,8 +124,8 @@ def _chains(vm, width: int):
 
 
 def fed_arrays(feeds: list, cfgs: list[Config]) -> tuple[dict, dict, jax.Array]:
-    """What a fed vmapped step (`make_vmapped_step(feeds=...)`) takes besides the state: the
-    store once on the device, every member's window tables stacked, every member's data key."""
+    """What `member_batches` takes besides the windows: the store once on the device, every
+    member's window tables stacked, every member's data key."""
     from posebert_jax.training.device_batches import STORE_ARRAYS
     store = jax.device_put({k: feeds[0].arrays[k] for k in STORE_ARRAYS})
     n = max(map(len, feeds))
@@ -146,25 +141,66 @@ def _padded_tables(feed, n: int) -> dict:
             if k not in STORE_ARRAYS}
 
 
-def _fed(steps, feeds: list):
-    """jit of (params[K], opt_state[K], store, tables[K], windows[K], step, data_keys[K],
-    keys[K], hp[K]) -> steps(params, opt_state, batch[K], step, keys, hp), every member's batch
-    built in the program from its own window stream (`device_batches`): one vmapped batch
-    function when the members draw alike, else one per member."""
+def member_batches(feeds: list):
+    """jit of (store, tables[K], windows[K], data_keys[K]) -> batch[K]: every member's batch from
+    its own window stream (`device_batches`), one vmapped batch function when the members draw
+    alike, else one per member, in one program."""
     alike = len({f.draw_signature() for f in feeds}) == 1
 
-    def run(params, opt_state, store, tables, windows, step, data_keys, keys, hp):
+    def run(store, tables, windows, key_data):
+        keys = jax.random.wrap_key_data(key_data)
         if alike:
-            batch = jax.vmap(lambda t, w, k: feeds[0].batch(dict(store, **t), w, k))(
-                tables, windows, data_keys)
-        else:
-            parts = [f.batch(dict(store, **jax.tree.map(lambda x: x[i], tables)),
-                             jax.tree.map(lambda x: x[i], windows), data_keys[i])
-                     for i, f in enumerate(feeds)]
-            batch = jax.tree.map(lambda *xs: jnp.stack(xs), *parts)
-        return steps(params, opt_state, batch, step, keys, hp)
+            return jax.vmap(lambda t, w, k: feeds[0].batch(dict(store, **t), w, k))(
+                tables, windows, keys)
+        parts = [f.batch(dict(store, **jax.tree.map(lambda x: x[i], tables)),
+                         jax.tree.map(lambda x: x[i], windows), keys[i])
+                 for i, f in enumerate(feeds)]
+        return jax.tree.map(lambda *xs: jnp.stack(xs), *parts)
 
-    return jax.jit(run, donate_argnums=(0, 1))
+    return jax.jit(run)
+
+
+class GroupBatches:
+    """The vmapped runner's batches on the device feed: every member's window stream read
+    together, their batches built by one program (`member_batches`) one step ahead of the step
+    (as `device_batches.PrefetchedBatches` does for a lone run). `member(k)` is member k's
+    iterator state for its RunBook (get_state / set_state at the batch last returned)."""
+
+    def __init__(self, iters: list, feeds: list, cfgs: list[Config]):
+        self.iters = iters
+        self.store, self.tables, keys = fed_arrays(feeds, cfgs)
+        self.key_data = jax.random.key_data(keys)
+        self.make = member_batches(feeds)
+        self.ahead = None
+        self.states = [it.get_state() for it in iters]
+
+    def _dispatch(self):
+        windows = stack_host_batches([next(it) for it in self.iters])
+        return (self.make(self.store, self.tables, windows, self.key_data),
+                [it.get_state() for it in self.iters])
+
+    def __next__(self) -> dict:
+        batch, self.states = self.ahead if self.ahead is not None else self._dispatch()
+        self.ahead = self._dispatch()
+        return batch
+
+    def member(self, k: int) -> "_MemberStream":
+        return _MemberStream(self, k)
+
+
+class _MemberStream:
+    """Member k's view of a `GroupBatches`: what its RunBook saves and restores."""
+
+    def __init__(self, group: GroupBatches, k: int):
+        self.group, self.k = group, k
+
+    def get_state(self):
+        return self.group.states[self.k]
+
+    def set_state(self, state) -> None:
+        self.group.iters[self.k].set_state(state)
+        self.group.states[self.k] = state
+        self.group.ahead = None
 
 
 def stack(trees: list) -> Any:
@@ -222,36 +258,44 @@ def train_vmapped(cfgs: list[Config], workdirs: list[str | Path], *, store=None,
         feeds = [DeviceFeed.for_config(cfg, store) for cfg in cfgs]
         if any(f is None for f in feeds):
             feeds = None  # every member on the host pipeline
+        streams, group = [], None
         for i, (cfg, wd) in enumerate(zip(cfgs, workdirs)):
             wd = Path(wd)
             trainer = Trainer(cfg, model_cfg, store.skeleton)
             ds = data_lib.make_train_dataset(cfg, store) if feeds is None else feeds[i].stream()
+            it = iter(ds)
+            if feeds is not None:
+                streams.append(it)
+                if group is None and len(streams) == len(cfgs):
+                    group = GroupBatches(streams, feeds, cfgs)
             val = make_val_batches(cfg, store) if cfg.train.eval_every else []
             wd.mkdir(parents=True, exist_ok=True)
             refuse_linked_run_files(wd)
             locks.enter_context(WorkdirLock(wd))
-            books.append(RunBook(cfg, wd, trainer, iter(ds), val, store_fingerprint=fingerprint,
+            books.append(RunBook(cfg, wd, trainer, it, val, store_fingerprint=fingerprint,
                                  accept_store_change=accept_store_change, skeleton=store.skeleton))
-            states.append(books[-1].open())
+        for k, b in enumerate(books):  # on the device feed, each book saves its member's state
+            if group is not None:
+                b.data_iter = group.member(k)
+            states.append(b.open())
         steps0 = {b.loop.step for b in books}
         if len(steps0) != 1:
             raise MultiRunError(f"members are at different steps {sorted(steps0)}: train them alone")
         K = len(books)
-        vstep = make_vmapped_step(books[0].trainer, feeds=feeds)
+        vstep = make_vmapped_step(books[0].trainer)
         keys = jnp.stack([b.trainer.base_key for b in books])
         hp = member_hparams(cfgs)
-        if feeds is None:
-            def step_fn(params, opt_state, batch, step):
-                return vstep(params, opt_state, batch, step, keys, hp)
-        else:
-            store_dev, tables, data_keys = fed_arrays(feeds, cfgs)
 
-            def step_fn(params, opt_state, windows, step):
-                return vstep(params, opt_state, store_dev, tables, windows, step, data_keys,
-                             keys, hp)
+        def step_fn(params, opt_state, batch, step):
+            return vstep(params, opt_state, batch, step, keys, hp)
+        if group is None:
+            def next_batch():
+                return stack_host_batches([next(b.data_iter) for b in books])
+        else:
+            next_batch = group.__next__
         _, _, seconds, start_step = run_loop(
             books, stack([s.params for s in states]), stack([s.opt_state for s in states]),
-            step_fn, lambda: stack_host_batches([next(b.data_iter) for b in books]),
+            step_fn, next_batch,
             member=unstack, record={"vmapped_members": K, **describe_feed(feeds and feeds[0])},
             stop_on_nonfinite=True,
             progress=progress, desc=f"train x{K}", show_losses=False)

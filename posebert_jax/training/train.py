@@ -64,8 +64,7 @@ class Trainer:
         joints = (partial(positions_root_at_origin, skeleton=skeleton) if skeleton is not None
                   else None)
         self.loss = LossSettings.from_config(cfg, joints)
-        # the pure step with everything static bound: jitted alone here, or fused with the
-        # batch maths by `device_batches.fused_step`
+        # the pure step with everything static bound (vmapped by `multirun`)
         self.step_fn = partial(train_step, self.graphdef, self.tx, self.loss,
                                base_key=self.base_key)
         # traced once per config and code version, then loaded by every later process
