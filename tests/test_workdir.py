@@ -229,7 +229,8 @@ def test_train_rows_report_where_the_time_goes(store_path, tmp_path, shared_trai
         return type("SlowStream", (), {"__iter__": lambda self: Slow(ds)})()
     monkeypatch.setattr(train_mod.data_lib, "make_train_dataset", slow_train_stream)
     train_and_evaluate(tiny_cfg(store_path, "train.steps=6", "train.eval_every=0",
-                                "train.log_every=3"), tmp_path / "run", progress=False)
+                                "train.log_every=3", "data.feed='host'"),  # the stream slowed
+                       tmp_path / "run", progress=False)
     train_rows = [r for r in read_metrics(tmp_path / "run") if r["kind"] == "train"]
     assert [r["step"] for r in train_rows] == [3, 6]
     for r in train_rows:
