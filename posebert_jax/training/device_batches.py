@@ -61,17 +61,17 @@ class DeviceFeed:
 
     def __init__(self, cfg: Config, store, split=None, *, augment: bool = True,
                  sequence_filter=None):
-        data_lib_store = data_lib._open_store(store)
+        store = data_lib._open_store(store)
         self.cfg = cfg
         self.aug = cfg.augment if augment else data_lib.no_augmentation(cfg.augment)
         self.mask_cfg = cfg.mask
         split = cfg.data.train_split if split is None else split
-        self.source = data_lib.window_source(cfg, data_lib_store, split, self.aug, sequence_filter)
-        up, spec = data_lib.up_axis_and_mirror(data_lib_store, self.aug)
+        self.source = data_lib.window_source(cfg, store, split, self.aug, sequence_filter)
+        up, spec = data_lib.up_axis_and_mirror(store, self.aug)
         self.up = {"x": 0, "y": 1, "z": 2}[up]
         self.mirror_spec = spec
         self.can_mirror = spec is not None and self.aug.mirror
-        sk = data_lib_store.skeleton
+        sk = store.skeleton
         self.T, self.J = self.source.window, int(sk.num_joints)
         self.frame_step = int(cfg.data.frame_step)
         self.root_offset = np.asarray(sk.offsets[0], np.float32)
@@ -84,9 +84,9 @@ class DeviceFeed:
             "f0": (src.seq_start[s] + span0).astype(np.int32), "L": L.astype(np.int32),
             "offset": (src.starts - span0).astype(np.int32),
             # component-major (6, F, J): the batch maths runs on long rows (`row_maths`)
-            "rot6d": np.ascontiguousarray(np.moveaxis(np.asarray(data_lib_store.rotations,
+            "rot6d": np.ascontiguousarray(np.moveaxis(np.asarray(store.rotations,
                                                                  np.float32), -1, 0)),
-            "root": np.asarray(data_lib_store.root_translation, np.float32)}
+            "root": np.asarray(store.root_translation, np.float32)}
 
     @classmethod
     def for_config(cls, cfg: Config, store, split=None, **kw) -> "DeviceFeed | None":
