@@ -16,22 +16,7 @@ from posebert_jax.data import masking as M
 from posebert_jax.data import pipeline as D
 from posebert_jax.data.store import MotionStore, write_store
 from posebert_jax.maths.skeleton import Skeleton
-
-P_MIN = 1e-4  # fixed seeds: a correct sampler passes at this level deterministically
-
-
-def runs_of_zeros(m):
-    d = np.diff(np.concatenate([[1.0], m, [1.0]]))
-    return np.flatnonzero(d > 0) - np.flatnonzero(d < 0)
-
-
-def same_distribution(a, b, bins):
-    """Chi-square two-sample test on integer samples a, b over `bins` values."""
-    ca = np.bincount(a, minlength=bins)
-    cb = np.bincount(b, minlength=bins)
-    keep = (ca + cb) > 0
-    return stats.chi2_contingency(np.stack([ca[keep], cb[keep]]))[1]
-
+from sampling_fixtures import P_MIN, assert_same_mask_laws, runs_of_zeros, same_distribution
 
 def reference_masks(cfg, n, T, count, seed):
     rng = np.random.default_rng(seed)
@@ -65,20 +50,7 @@ def test_batch_masks_match_the_per_window_reference(mask_cfg, n):
     got = BS.sample_masks(np.random.default_rng(2), np.full(count, n), T, mask_cfg)
     assert got.shape == (count, T) and got.dtype == np.float32
     assert np.all(got[:, n:] == 0)  # padding is never visible
-    for f in (lambda m: int((m[:n] == 0).sum()), lambda m: len(runs_of_zeros(m[:n]))):
-        a = np.array([f(m) for m in ref])
-        b = np.array([f(m) for m in got])
-        if a.max() == a.min() == b.max() == b.min():
-            continue
-        assert same_distribution(a, b, T + 1) > P_MIN
-    ra = np.concatenate([runs_of_zeros(m[:n]) for m in ref])
-    rb = np.concatenate([runs_of_zeros(m[:n]) for m in got])
-    if len(ra) or len(rb):
-        assert same_distribution(ra, rb, T + 1) > P_MIN
-    # where the masked frames are: how the masked frames spread over the positions
-    table = np.stack([(ref[:, :n] == 0).sum(0), (got[:, :n] == 0).sum(0)])
-    if table.sum():
-        assert stats.chi2_contingency(table).pvalue > P_MIN
+    assert_same_mask_laws(ref, got, n, T)
 
 
 def test_long_windows_block_lengths_match_the_reference():

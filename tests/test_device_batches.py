@@ -22,20 +22,7 @@ from posebert_jax.maths import np_rotations as npr
 from posebert_jax.training import device_batches as DB
 from posebert_jax.training import device_draws as dd
 from posebert_jax.training import row_maths as rm
-
-P_MIN = 1e-4
-
-
-def same_distribution(a, b, bins):
-    ca, cb = np.bincount(a, minlength=bins), np.bincount(b, minlength=bins)
-    keep = (ca + cb) > 0
-    return stats.chi2_contingency(np.stack([ca[keep], cb[keep]]))[1]
-
-
-def runs_of_zeros(m):
-    d = np.diff(np.concatenate([[1.0], m, [1.0]]))
-    return np.flatnonzero(d > 0) - np.flatnonzero(d < 0)
-
+from sampling_fixtures import P_MIN, assert_same_mask_laws, runs_of_zeros, same_distribution
 
 def keys(n, seed=0):
     return jax.random.split(jax.random.key(seed), n)
@@ -150,19 +137,7 @@ def test_masks_follow_the_host_sampler(mask_cfg, n):
     ref = BS.sample_masks(np.random.default_rng(2), np.full(count, n), T, mask_cfg)
     got = np.asarray(jax.jit(jax.vmap(lambda k: dd.window_mask(k, n, T, mask_cfg)))(keys(count)))
     assert got.shape == (count, T) and np.all(got[:, n:] == 0)
-    for f in (lambda m: int((m[:n] == 0).sum()), lambda m: len(runs_of_zeros(m[:n]))):
-        a, b = np.array([f(m) for m in ref]), np.array([f(m) for m in got])
-        if a.max() == a.min() == b.max() == b.min():
-            assert a[0] == b[0]
-            continue
-        assert same_distribution(a, b, T + 1) > P_MIN
-    ra = np.concatenate([runs_of_zeros(m[:n]) for m in ref])
-    rb = np.concatenate([runs_of_zeros(m[:n]) for m in got])
-    if len(ra) or len(rb):
-        assert same_distribution(ra, rb, T + 1) > P_MIN
-    table = np.stack([(ref[:, :n] == 0).sum(0), (got[:, :n] == 0).sum(0)])
-    if table.sum():
-        assert stats.chi2_contingency(table).pvalue > P_MIN
+    assert_same_mask_laws(ref, got, n, T)
 
 
 def test_long_window_blocks_follow_the_host_sampler():

@@ -160,47 +160,57 @@ def member_batches(feeds: list):
     return jax.jit(run)
 
 
+class _Zipped:
+    """Every member's window iterator read together: next = their window batches stacked, the
+    state = the list of their states (what `PrefetchedBatches` looks ahead over)."""
+
+    def __init__(self, iters: list):
+        self.iters = iters
+
+    def __next__(self) -> dict:
+        return stack_host_batches([next(it) for it in self.iters])
+
+    def get_state(self) -> list:
+        return [it.get_state() for it in self.iters]
+
+    def set_state(self, states: list) -> None:
+        for it, st in zip(self.iters, states):
+            it.set_state(st)
+
+
 class GroupBatches:
     """The vmapped runner's batches on the device feed: every member's window stream read
     together, their batches built by one program (`member_batches`) one step ahead of the step
-    (as `device_batches.PrefetchedBatches` does for a lone run). `member(k)` is member k's
-    iterator state for its RunBook (get_state / set_state at the batch last returned)."""
+    (`device_batches.PrefetchedBatches`). `member(k)` is member k's iterator state for its
+    RunBook (get_state / set_state at the batch last returned)."""
 
     def __init__(self, iters: list, feeds: list, cfgs: list[Config]):
-        self.iters = iters
-        self.store, self.tables, keys = fed_arrays(feeds, cfgs)
-        self.key_data = jax.random.key_data(keys)
-        self.make = member_batches(feeds)
-        self.ahead = None
-        self.states = [it.get_state() for it in iters]
-
-    def _dispatch(self):
-        windows = stack_host_batches([next(it) for it in self.iters])
-        return (self.make(self.store, self.tables, windows, self.key_data),
-                [it.get_state() for it in self.iters])
+        from posebert_jax.training.device_batches import PrefetchedBatches
+        store, tables, keys = fed_arrays(feeds, cfgs)
+        key_data, make = jax.random.key_data(keys), member_batches(feeds)
+        self.batches = PrefetchedBatches(_Zipped(iters),
+                                         lambda w: make(store, tables, w, key_data))
 
     def __next__(self) -> dict:
-        batch, self.states = self.ahead if self.ahead is not None else self._dispatch()
-        self.ahead = self._dispatch()
-        return batch
+        return next(self.batches)
 
     def member(self, k: int) -> "_MemberStream":
-        return _MemberStream(self, k)
+        return _MemberStream(self.batches, k)
 
 
 class _MemberStream:
-    """Member k's view of a `GroupBatches`: what its RunBook saves and restores."""
+    """Member k's view of a group's batch iterator: what its RunBook saves and restores."""
 
-    def __init__(self, group: GroupBatches, k: int):
-        self.group, self.k = group, k
+    def __init__(self, batches, k: int):
+        self.batches, self.k = batches, k
 
     def get_state(self):
-        return self.group.states[self.k]
+        return self.batches.get_state()[self.k]
 
     def set_state(self, state) -> None:
-        self.group.iters[self.k].set_state(state)
-        self.group.states[self.k] = state
-        self.group.ahead = None
+        states = list(self.batches.get_state())
+        states[self.k] = state
+        self.batches.set_state(states)
 
 
 def stack(trees: list) -> Any:
@@ -258,26 +268,20 @@ def train_vmapped(cfgs: list[Config], workdirs: list[str | Path], *, store=None,
         feeds = [DeviceFeed.for_config(cfg, store) for cfg in cfgs]
         if any(f is None for f in feeds):
             feeds = None  # every member on the host pipeline
-        streams, group = [], None
+        group = None if feeds is None else GroupBatches(
+            [iter(f.stream()) for f in feeds], feeds, cfgs)
         for i, (cfg, wd) in enumerate(zip(cfgs, workdirs)):
             wd = Path(wd)
             trainer = Trainer(cfg, model_cfg, store.skeleton)
-            ds = data_lib.make_train_dataset(cfg, store) if feeds is None else feeds[i].stream()
-            it = iter(ds)
-            if feeds is not None:
-                streams.append(it)
-                if group is None and len(streams) == len(cfgs):
-                    group = GroupBatches(streams, feeds, cfgs)
+            # on the device feed each book saves and restores its member's part of the group
+            it = iter(data_lib.make_train_dataset(cfg, store)) if group is None else group.member(i)
             val = make_val_batches(cfg, store) if cfg.train.eval_every else []
             wd.mkdir(parents=True, exist_ok=True)
             refuse_linked_run_files(wd)
             locks.enter_context(WorkdirLock(wd))
             books.append(RunBook(cfg, wd, trainer, it, val, store_fingerprint=fingerprint,
                                  accept_store_change=accept_store_change, skeleton=store.skeleton))
-        for k, b in enumerate(books):  # on the device feed, each book saves its member's state
-            if group is not None:
-                b.data_iter = group.member(k)
-            states.append(b.open())
+            states.append(books[-1].open())
         steps0 = {b.loop.step for b in books}
         if len(steps0) != 1:
             raise MultiRunError(f"members are at different steps {sorted(steps0)}: train them alone")

@@ -64,13 +64,11 @@ class Trainer:
         joints = (partial(positions_root_at_origin, skeleton=skeleton) if skeleton is not None
                   else None)
         self.loss = LossSettings.from_config(cfg, joints)
-        # the pure step with everything static bound (vmapped by `multirun`)
-        self.step_fn = partial(train_step, self.graphdef, self.tx, self.loss,
-                               base_key=self.base_key)
         # traced once per config and code version, then loaded by every later process
         # (`exported`): a warm start skips tracing the step
-        self.train_step = PersistentJit(self.step_fn, static=(to_dict(cfg), model_cfg, skeleton),
-                                        donate_argnums=(0, 1), name="train_step")
+        self.train_step = PersistentJit(
+            partial(train_step, self.graphdef, self.tx, self.loss, base_key=self.base_key),
+            static=(to_dict(cfg), model_cfg, skeleton), donate_argnums=(0, 1), name="train_step")
         self.eval_step = jax.jit(partial(eval_step, self.graphdef, self.loss))
         self._eval_all = jax.jit(lambda params, stacked: jax.lax.map(
             partial(eval_step, self.graphdef, self.loss, params), stacked))
