@@ -12,6 +12,7 @@ import random
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -57,10 +58,18 @@ def _summary(res, workdir: Path) -> dict:
 
 
 class _Injector:
-    """Counts calls of every write point; raises Crash before call number `crash_at`."""
+    """Records every write point's calls; raises Crash before the call that was number
+    `crash_at` of the `reference` calls.
 
-    def __init__(self, monkeypatch, crash_at=None):
-        self.calls, self.crash_at = [], crash_at
+    Checkpoints are written by a background thread (`ckpt.background`) while the loop writes
+    metrics rows, so the order of calls between the two threads varies from run to run; each
+    thread's own order does not. A call is therefore named by its label and how many calls of
+    that label came before it, which is the same in every run."""
+
+    def __init__(self, monkeypatch, crash_at=None, reference=None):
+        self.calls, self.lock = [], threading.Lock()
+        self.target = None if crash_at is None else _occurrence(reference, crash_at)
+        self.seen: dict = {}
         for owner, name in WRITE_POINTS:
             real = getattr(owner, name)
             monkeypatch.setattr(owner, name, self._wrap(name, real))
@@ -69,11 +78,19 @@ class _Injector:
         def hooked(*args, **kwargs):
             paths = [a for a in args if isinstance(a, Path)]
             where = "/".join(paths[-1].parts[-2:]) if paths else ""
-            self.calls.append(f"{name} {where}".strip())
-            if len(self.calls) - 1 == self.crash_at:
-                raise Crash(f"crash before {self.calls[-1]} (write {self.crash_at})")
+            label = f"{name} {where}".strip()
+            with self.lock:
+                self.calls.append(label)
+                n = self.seen[label] = self.seen.get(label, -1) + 1
+            if (label, n) == self.target:
+                raise Crash(f"crash before {label} (its call {n})")
             return real(*args, **kwargs)
         return hooked
+
+
+def _occurrence(calls, k):
+    """(label, how many calls of that label came before call k)."""
+    return calls[k], calls[:k].count(calls[k])
 
 
 @pytest.fixture(scope="module")
@@ -163,17 +180,22 @@ def test_the_sampled_write_points_change_with_the_source(reference, monkeypatch)
     assert len(samples) > 1
 
 
-def test_a_crash_at_any_write_resumes_to_the_uninterrupted_run(reference, store_path,
+@pytest.mark.parametrize("background", ["off", "on"])
+def test_a_crash_at_any_write_resumes_to_the_uninterrupted_run(background, reference, store_path,
                                                               trainer_cache, tmp_path, monkeypatch):
     """Every write in the slow suite (POSEBERT_SLOW_TESTS=1); the dangerous ones and a sample
-    that changes with the source otherwise (`_crash_points`)."""
+    that changes with the source otherwise (`_crash_points`). With checkpoints written in the
+    background (`ckpt.background=on`, a writer thread beside the loop's metrics writes), the
+    dangerous ones only, against the same uninterrupted run."""
     ref_res, ref_summary, calls, extra = reference
     monkeypatch.setattr(train_mod, "Trainer", trainer_cache)
-    points = _crash_points(calls, ref_res["best_step"])
+    points = (_crash_points(calls, ref_res["best_step"]) if background == "off"
+              else _key_crash_points(calls, ref_res["best_step"]))
+    extra = [*extra, f"ckpt.background={background!r}"]
     for k in points:
         wd = tmp_path / f"crash{k}"
         with monkeypatch.context() as mp:
-            _Injector(mp, crash_at=k)
+            _Injector(mp, crash_at=k, reference=calls)
             with pytest.raises(Crash):
                 train_and_evaluate(_cfg(store_path, *extra), wd, progress=False)
         res = train_and_evaluate(_cfg(store_path, *extra), wd, progress=False)

@@ -103,7 +103,8 @@ def test_enumerations_are_literal_annotations():
         "model.init_fill": ("nearest", "linear"), "model.dtype": ("float32", "bfloat16", "float16"),
         "model.arch": ("posebert", "bigru"), "data.representation": REPRESENTATIONS,
         "augment.up_axis": tuple(AXES), "optim.schedule": ("constant", "cosine"),
-        "train.precision": ("fp32", "bf16", "auto"), "data.feed": ("auto", "device", "host")}
+        "train.precision": ("fp32", "bf16", "auto"), "data.feed": ("auto", "device", "host"),
+        "ckpt.background": ("auto", "on", "off")}
     assert REPRESENTATIONS == ("rotations", "keypoints3d", "keypoints3d+2d")
     assert AXES == {"x": 0, "y": 1, "z": 2}
 

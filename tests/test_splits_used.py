@@ -139,3 +139,28 @@ def test_a_sweep_point_is_scored_on_its_studys_split(tmp_path):
     path.write_text('BASE = "tiny"\ndef get_sweep():\n    return [{"model.depth": 1}]\nSPLIT = 3\n')
     with pytest.raises(StudyError, match="SPLIT"):
         load_study(path)
+
+
+def test_the_sweeps_baseline_columns_are_tuned_on_validation(tmp_path):
+    """score_workdir's Savitzky-Golay column is the filter with the window and order tuned on
+    the store's validation split (scored independently here with those values), and the tuned
+    filter is no worse on validation than the untuned default."""
+    from train_fixtures import tiny_cfg
+    from posebert_jax.data.store import MotionStore
+    from motion_fixtures import write_tiny_store
+    from posebert_jax.evaluation.evaluate import DENOISE, evaluate_sequences, split_rotmats
+    from posebert_jax.evaluation.tasks import tune_baselines
+    from posebert_jax.sweeps.results import score_workdir
+    from posebert_jax.training.train import train_and_evaluate
+    store_path = write_tiny_store(tmp_path / "store")
+    wd = tmp_path / "run"
+    train_and_evaluate(tiny_cfg(store_path, "train.steps=2", "train.eval_every=1"), wd, progress=False)
+    scores = score_workdir(wd)
+    store = MotionStore.open(store_path)
+    tuned = tune_baselines(store, tasks=("denoise", "fill"))["error_models"]["denoise"]["savgol"]
+    sg = tuned["params"]
+    ref = evaluate_sequences(split_rotmats(store, "val"), store.skeleton, DENOISE,
+                             methods=("savgol",), savgol_window=sg["window"],
+                             savgol_order=sg["order"])["savgol"]
+    assert scores["val_denoise"]["savgol"]["mpjpe"] == pytest.approx(ref["mpjpe"], rel=1e-6)
+    assert tuned["mpjpe"] <= tuned["default"]["mpjpe"] + 1e-9

@@ -485,6 +485,10 @@ class CkptConfig:
     keep: int = 3                   # keep the last k
     keep_best: bool = True          # also keep the best by validation loss in best/
     resume: bool = True             # continue from the latest checkpoint in the work dir
+    # Write checkpoints on a thread while training goes on (one process): "auto" does on an
+    # accelerator, not on a CPU, where the writer took the cores the step runs on (2-core EPYC:
+    # loop 0.92x with it, 0.98x without, against a run without validation or checkpoints).
+    background: Literal["auto", "on", "off"] = "auto"
 
     def __post_init__(self):
         check_types(self)

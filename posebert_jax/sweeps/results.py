@@ -109,14 +109,18 @@ def _dilated_predict(predict, step: int):
 
 
 def score_workdir(workdir: str | Path, *, splits=("val",)) -> dict:
-    """Denoise / fill metrics on `splits` (validation by default: a sweep chooses on them) of a trained work dir (best checkpoint), for tables.
+    """Denoise / fill metrics on `splits` (validation by default: a sweep chooses on them) of a
+    trained work dir (best checkpoint), for tables; Savitzky-Golay and the median tuned on the
+    store's validation split (`tasks.tune_baselines`, once per store and process), so every
+    point's baseline columns are the tuned ones the reports print.
 
     Uses evaluate.evaluate_sequences on whole sequences; a model trained on every k-th frame
     (data.frame_step = k) is run on the k interleaved phases of each window of T*k frames, so its
     scores are at the store's frame rate like every other point's.
     """
     from posebert_jax.data.store import MotionStore
-    from posebert_jax.evaluation.evaluate import DENOISE, FILL, evaluate_sequences, split_rotmats
+    from posebert_jax.evaluation.evaluate import DENOISE, FILL, SequenceModel, split_rotmats
+    from posebert_jax.evaluation.tasks import score_task
     from posebert_jax.training.train import load_trained
     trainer, params, cfg = load_trained(workdir)
     store = MotionStore.open(cfg.data.store)
@@ -125,12 +129,22 @@ def score_workdir(workdir: str | Path, *, splits=("val",)) -> dict:
     window = cfg.data.window * step
     if step > 1:
         predict = _dilated_predict(predict, step)
+    model = SequenceModel(predict, window)
+    tuning = _store_tuning(str(store.path))
     out = {}
     for split in splits:
         if split not in store.splits:
             continue
         seqs = split_rotmats(store, split)
         for task in (DENOISE, FILL):
-            out[f"{split}_{task.name}"] = evaluate_sequences(seqs, store.skeleton, task,
-                                                             predict_fn=predict, window=window)
+            out[f"{split}_{task.name}"] = score_task(seqs, store.skeleton, task, model=model,
+                                                     tuning=tuning)
     return out
+
+
+@functools.lru_cache(maxsize=4)
+def _store_tuning(store_path: str) -> dict:
+    """`tune_baselines` of a store (rotation models: no placement), once per process."""
+    from posebert_jax.data.store import MotionStore
+    from posebert_jax.evaluation.tasks import tune_baselines
+    return tune_baselines(MotionStore.open(store_path), tasks=("denoise", "fill"))

@@ -4,7 +4,7 @@ Layout under a work dir::
 
     workdir/checkpoints/<step>/   the last `keep` checkpoints
     workdir/best/<step>/          the best by validation loss (the one the newest checkpoint names;
-                                  a newer best waits there for the next checkpoint to commit it)
+                                  the loop writes a new best just before the checkpoint that names it)
 
 and inside each step folder::
 
@@ -20,6 +20,12 @@ nothing is read from it. The training loop then falls back to the newest intact 
 (`restore_newest`), moving the damaged folder aside to `<step>.damaged` (kept, never deleted).
 A folder without a manifest (written before checkpoints carried checksums) cannot be verified and
 is refused, with that reason.
+
+With `background=True` (`ckpt.background`, one process) `save` copies the state to host memory
+and returns; one writer thread then writes the folder exactly as above, and the prunes queued
+after it, in order, while the steps go on. `wait` (called before the loop returns, on a signal,
+and by every restore) blocks until they are on disk and raises the first error of any of them;
+after an error the writer runs nothing more, as a process that died there would.
 """
 from __future__ import annotations
 
@@ -28,12 +34,12 @@ import json
 import logging
 import os
 import shutil
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
 from posebert_jax.common.files import flatten, fsync_dir, read_json, write_json
 from posebert_jax.config.loading import to_dict
@@ -59,8 +65,15 @@ class Restored(NamedTuple):
     folder: Path
 
 
+def _ocp():
+    """orbax.checkpoint, imported at the first save or restore (~0.5 s a fresh run does not
+    spend before its first step; a background save imports it on the writer thread)."""
+    import orbax.checkpoint as ocp
+    return ocp
+
+
 def _abstract(tree):
-    return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
+    return jax.tree.map(_ocp().utils.to_shape_dtype_struct, tree)
 
 
 def _files(folder: Path) -> list[Path]:
@@ -76,6 +89,7 @@ def _sha256(path: Path) -> str:
 
 # Write points of a save, module functions so tests can inject a crash or a full disk at each.
 def _write_state(path: Path, tree) -> None:
+    ocp = _ocp()
     ocp.Checkpointer(ocp.StandardCheckpointHandler()).save(path, args=ocp.args.StandardSave(tree))
 
 
@@ -135,9 +149,15 @@ class RunCheckpointer:
     """
 
     def __init__(self, workdir: str | Path, *, keep: int = 3, keep_best: bool = True,
-                 read_only: bool = False):
+                 read_only: bool = False, background: bool = False):
         self.workdir = Path(workdir).absolute()
         self.keep, self.keep_best, self.read_only = keep, keep_best, read_only
+        # The writer thread needs no barrier between processes: one process only.
+        self.background = background and not read_only and jax.process_count() == 1
+        self._writer: ThreadPoolExecutor | None = None
+        self._queued: list[Future] = []
+        self._failed: BaseException | None = None  # the writer's first error, raised by wait()
+        self._queued_step: int | None = None
         if not read_only and parallel.is_primary():  # leftovers of a killed save or prune
             for kind in ("checkpoints", "best"):
                 d = self.workdir / kind
@@ -160,9 +180,49 @@ class RunCheckpointer:
         return self._dir(best) / str(step)
 
     # ------------------------------------------------------------------ saving
+    def _queue(self, fn, *args) -> None:
+        """Runs fn(*args) on the writer thread after everything queued before it."""
+        if self._writer is None:
+            self._writer = ThreadPoolExecutor(1, thread_name_prefix="checkpoint-writer")
+
+        def guarded():
+            if self._failed is None:  # after an error nothing more is written
+                try:
+                    fn(*args)
+                except BaseException as e:  # noqa: B902 - re-raised by wait() in the caller
+                    self._failed = e
+        self._queued.append(self._writer.submit(guarded))
+
+    def wait(self) -> None:
+        """Blocks until every queued save and prune is on disk; raises the first error of any."""
+        queued, self._queued = self._queued, []
+        for f in queued:
+            f.result()
+        if self._failed is not None:
+            e, self._failed = self._failed, None
+            raise e
+
+    def pending(self) -> int:
+        """Queued saves and prunes not finished yet."""
+        return sum(not f.done() for f in self._queued)
+
     def save(self, step: int, state, *, run: dict, config: dict, best: bool = False) -> Path:
-        """Writes checkpoints/<step> (or best/<step>), replacing a folder of that step."""
+        """Writes checkpoints/<step> (or best/<step>), replacing a folder of that step; with
+        `background`, queues the write of a host copy of `state` and returns at once."""
         assert not self.read_only
+        if self._failed is not None:
+            self.wait()  # a queued save failed: raise it here, before anything else is written
+        if self.background:
+            if step != self._queued_step:  # one step's writes in flight at most (bounded memory)
+                self.wait()
+            self._queued_step = step
+            # A copy: the caller's buffers are donated to the next step while this is written.
+            host = jax.tree.map(lambda x: np.array(x, copy=True), state)
+            self._queue(self._write, step, host, run, config, best)
+            return self.folder(step, best=best)
+        return self._write(step, state, run, config, best)
+
+    def _write(self, step: int, state, run: dict, config: dict, best: bool) -> Path:
         final = self.folder(step, best=best)
         partial = final.with_name(f".{step}.partial")
         if parallel.is_primary():  # several processes: one writes the files, all the state
@@ -171,6 +231,8 @@ class RunCheckpointer:
                 shutil.rmtree(partial)
             partial.mkdir()
         parallel.sync(f"save {partial}")
+        if jax.process_count() == 1:  # NumPy leaves: Orbax writes them at half the CPU time
+            state = jax.tree.map(np.asarray, state)
         try:
             _write_state(partial / "state", parallel.global_tree(state))
         except OSError:
@@ -190,9 +252,16 @@ class RunCheckpointer:
 
     def prune(self, *, best_step: int | None) -> None:
         """Keeps the newest `keep` checkpoints and, in best/, only `best_step` (the best the
-        newest checkpoint names). Call after a checkpoint has been committed."""
+        newest checkpoint names). Call after a checkpoint has been committed (with `background`,
+        queued after the saves before it)."""
         if not parallel.is_primary():
             return
+        if self.background:
+            self._queue(self._prune, best_step)
+            return
+        self._prune(best_step)
+
+    def _prune(self, best_step: int | None) -> None:
         for s in self.steps()[:-self.keep]:
             _remove(self.folder(s))
         for s in self.steps(best=True) if self.keep_best else ():
@@ -222,6 +291,7 @@ class RunCheckpointer:
         without `optim.decay_steps`, train.steps must not change either. A mismatch is a
         CheckpointError listing the differences.
         """
+        self.wait()  # a queued save of this work dir lands first
         steps = self.steps(best=best)
         if step is None:
             if not steps:
@@ -237,6 +307,7 @@ class RunCheckpointer:
         if config is not None:
             _check_compatible(folder, saved_config, config)
         try:
+            ocp = _ocp()
             state = ocp.Checkpointer(ocp.StandardCheckpointHandler()).restore(
                 folder / "state",
                 args=ocp.args.StandardRestore(_abstract(parallel.global_tree(state_like))))
@@ -254,6 +325,7 @@ class RunCheckpointer:
         """The newest checkpoint that verifies, and the (folder, reason) of the damaged newer
         ones, each logged as a warning. No intact one: a CheckpointError naming them all.
         An incompatible config is an error, not a reason to fall back."""
+        self.wait()
         damaged: list[tuple[Path, str]] = []
         for step in reversed(self.steps(best=best)):
             folder = self.folder(step, best=best)
@@ -279,7 +351,7 @@ RESUMABLE_CHANGES = ("name", "train.steps", "train.time_limit_s", "train.log_eve
                      "train.eval_every", "train.early_stop_patience", "train.num_workers",
                      "train.devices",
                      "data.read_threads", "data.prefetch_batches", "ckpt.every", "ckpt.keep",
-                     "ckpt.keep_best", "ckpt.resume")
+                     "ckpt.keep_best", "ckpt.resume", "ckpt.background")
 
 
 def _config_defaults() -> dict:

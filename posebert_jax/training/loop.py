@@ -175,6 +175,12 @@ class RunnerState:
         return self.rows_of(jax.device_get(self.pending), k)
 
 
+def background_saves(cfg: Config) -> bool:
+    """Whether `ckpt.background` writes this run's checkpoints on a thread (see CkptConfig)."""
+    return cfg.ckpt.background == "on" or (cfg.ckpt.background == "auto"
+                                           and jax.default_backend() != "cpu")
+
+
 class RunBook:
     """One run's bookkeeping in the loop: its work dir's files (config.json, metrics.jsonl,
     checkpoints/, best/), its LoopState and the decisions taken after each step.
@@ -191,8 +197,15 @@ class RunBook:
         self.store_fingerprint, self.accept_store_change = store_fingerprint, accept_store_change
         self.skeleton = skeleton  # saved with the run: evaluate / refine compare files against it
         self.saved_step: int | None = None  # the step of the newest checkpoints/ save
+        # A new best is kept in host memory and written to best/ just before the checkpoint that
+        # names it (one write per checkpoint, not one per improvement; a crash in between resumes
+        # from the checkpoint before, and the replayed steps find the same best again). Several
+        # processes hold no host copy of a sharded state: they write it at once.
+        self.best_pending: tuple | None = None  # (step, host checkpoint tree, run.json)
+        self.defer_best = jax.process_count() == 1
         self.cfg_dict = to_dict(cfg)
-        self.ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best)
+        self.ckpt = RunCheckpointer(workdir, keep=cfg.ckpt.keep, keep_best=cfg.ckpt.keep_best,
+                                     background=background_saves(cfg))
         self.loop = LoopState()
         self.carried: list = []       # host metrics restored with the checkpoint, not yet logged
         self.mlog: Any = None
@@ -298,7 +311,7 @@ class RunBook:
                                               or vm["loss"] < loop.best_val_loss):
                 loop.best_val_loss, loop.best_step, loop.evals_since_best = vm["loss"], step, 0
                 if self.cfg.ckpt.keep_best:
-                    self.save(state, k, best=True)  # committed by the next checkpoint, which names it
+                    self.save(state, k, best=True)  # written with the next checkpoint, which names it
             if say is not None:
                 say(f"step {step}: val loss {vm['loss']:.4g} (best {loop.best_val_loss:.4g})")
             if t.early_stop_patience and loop.evals_since_best >= t.early_stop_patience:
@@ -310,14 +323,22 @@ class RunBook:
             log.info("%s: stopping at step %d: %s", self.workdir, step, loop.stopped)
 
     def save(self, state: RunnerState, k: int, *, best: bool = False) -> None:
-        """Checkpoints (or best/) this run at its step, with the metrics not logged yet."""
-        if not best:
-            self.saved_step = self.loop.step
+        """Checkpoints (or best/) this run at its step, with the metrics not logged yet; a best/
+        save waits in host memory for the next checkpoint (`best_pending`)."""
         self.loop.pending = self.carried + state.pending_of(k)
         tree = self.trainer.checkpoint_tree(
             TrainState(state.params_of(k), state.opt_state_of(k), self.loop.step))
-        self.ckpt.save(self.loop.step, tree, config=self.cfg_dict, best=best,
-                       run={"loop": self.loop.to_json(), "iterator": self.data_iter.get_state()})
+        run = {"loop": self.loop.to_json(), "iterator": self.data_iter.get_state()}
+        if best and self.defer_best:  # a copy: the next step donates these buffers
+            self.best_pending = (self.loop.step, jax.tree.map(np.array, tree), run)
+            return
+        if not best:
+            self.saved_step = self.loop.step
+            if self.best_pending is not None:  # the best this checkpoint names, first
+                step, host, best_run = self.best_pending
+                self.ckpt.save(step, host, config=self.cfg_dict, best=True, run=best_run)
+                self.best_pending = None
+        self.ckpt.save(self.loop.step, tree, config=self.cfg_dict, best=best, run=run)
 
     def result(self, seconds: float, start_step: int) -> dict:
         """What both runners return for this run."""
@@ -392,12 +413,24 @@ def run_loop(books: list[RunBook], params, opt_state, step_fn, next_batch: Calla
                     b.after_step(step, last, live, k, say)
                 if stop.received and not last:
                     _save_and_stop(books, live, step, stop.received)
+        for b in books:  # every checkpoint on disk (and its errors raised) before returning
+            b.ckpt.wait()
     finally:
         bar.close()
         for b in books:
+            _drain(b)
             if b.mlog is not None:
                 b.mlog.close()
     return live.params, live.opt_state, time.perf_counter() - t0, start_step
+
+
+def _drain(book: RunBook) -> None:
+    """Lets a queued checkpoint write finish while another error leaves the loop (its own
+    error is logged: the one already raised is the one to report)."""
+    try:
+        book.ckpt.wait()
+    except BaseException as e:  # noqa: B902
+        log.warning("%s: a checkpoint written in the background failed too: %s", book.workdir, e)
 
 
 def _save_and_stop(books: list[RunBook], live: RunnerState, step: int, signame: str) -> None:
@@ -409,6 +442,7 @@ def _save_and_stop(books: list[RunBook], live: RunnerState, step: int, signame: 
         if b.saved_step != step:
             b.save(live, k)
             b.ckpt.prune(best_step=b.keep_best_step)
+        b.ckpt.wait()
         saved.append(str(b.ckpt.folder(step)))
     where = ", ".join(saved) if len(saved) <= 2 else f"{saved[0]} and {len(saved) - 1} more"
     raise TrainingInterrupted(f"{signame}: stopped after step {step}, saved {where or 'nothing'}; "

@@ -74,10 +74,13 @@ class Trainer:
             partial(eval_step, self.graphdef, self.loss, params), stacked))
         self._val = None  # (the validation batches, stacked)
         self.predict = jax.jit(partial(predict, self.graphdef))
+        self._init_state = jax.jit(lambda p: (jax.tree.map(jnp.copy, p), self.tx.init(p)))
 
     def init_state(self) -> TrainState:
-        params = jax.tree.map(jnp.copy, self.init_params)
-        return TrainState(params, self.tx.init(params), 0)
+        """A fresh copy of the initial parameters and their optimizer state: one program (one
+        eager copy per leaf and one zeros per moment were ~30 programs to load at every start)."""
+        params, opt_state = self._init_state(self.init_params)
+        return TrainState(params, opt_state, 0)
 
     def model(self, params) -> nnx.Module:
         return nnx.merge(self.graphdef, params)
