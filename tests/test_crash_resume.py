@@ -66,7 +66,8 @@ class _Injector:
     thread's own order does not. A call is therefore named by its label and how many calls of
     that label came before it, which is the same in every run."""
 
-    def __init__(self, monkeypatch, crash_at=None, reference=None):
+    def __init__(self, monkeypatch, workdir: Path, crash_at=None, reference=None):
+        self.workdir = Path(workdir)  # labels name files relative to it: the same in every run
         self.calls, self.lock = [], threading.Lock()
         self.target = None if crash_at is None else _occurrence(reference, crash_at)
         self.seen: dict = {}
@@ -77,7 +78,7 @@ class _Injector:
     def _wrap(self, name, real):
         def hooked(*args, **kwargs):
             paths = [a for a in args if isinstance(a, Path)]
-            where = "/".join(paths[-1].parts[-2:]) if paths else ""
+            where = self._where(paths[-1]) if paths else ""
             label = f"{name} {where}".strip()
             with self.lock:
                 self.calls.append(label)
@@ -86,6 +87,13 @@ class _Injector:
                 raise Crash(f"crash before {label} (its call {n})")
             return real(*args, **kwargs)
         return hooked
+
+
+    def _where(self, path: Path) -> str:
+        try:
+            return path.relative_to(self.workdir).as_posix()
+        except ValueError:  # outside the work dir (none of the run's writes)
+            return "/".join(path.parts[-2:])
 
 
 def _occurrence(calls, k):
@@ -99,8 +107,8 @@ def reference(store_path, trainer_cache, tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setattr(train_mod, "Trainer", trainer_cache)
     for lr in LRS:
-        inj = _Injector(mp)
         wd = tmp_path_factory.mktemp("ref") / "run"
+        inj = _Injector(mp, wd)
         extra = [f"optim.lr={lr}"]
         res = train_and_evaluate(_cfg(store_path, *extra), wd, progress=False)
         if (res["stopped"] and res["best_step"] % 4 and res["steps"] >= 12
@@ -195,7 +203,7 @@ def test_a_crash_at_any_write_resumes_to_the_uninterrupted_run(background, refer
     for k in points:
         wd = tmp_path / f"crash{k}"
         with monkeypatch.context() as mp:
-            _Injector(mp, crash_at=k, reference=calls)
+            _Injector(mp, wd, crash_at=k, reference=calls)
             with pytest.raises(Crash):
                 train_and_evaluate(_cfg(store_path, *extra), wd, progress=False)
         res = train_and_evaluate(_cfg(store_path, *extra), wd, progress=False)
