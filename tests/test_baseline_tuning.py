@@ -114,6 +114,14 @@ def test_score_is_the_reports_metric():
             ref["savgol"]["mpjpe"], rel=1e-4)
         assert bt.score(d, SK, "median", {"window": 5}) == pytest.approx(
             ref["median"]["mpjpe"], rel=1e-4)
+        # another median window goes through evaluate_sequences' own median_window
+        ref9 = evaluate_sequences(seqs, SK, task, methods=("input", "median"), median_window=9)
+        assert bt.score(d, SK, "median", {"window": 9}) == pytest.approx(
+            ref9["median"]["mpjpe"], rel=1e-4)
+        assert ref9["median"]["mpjpe"] != pytest.approx(ref["median"]["mpjpe"], rel=1e-6)
+        # a median over one frame is the (nearest-filled) input itself
+        one = evaluate_sequences(seqs, SK, task, methods=("input", "median"), median_window=1)
+        assert one["median"]["mpjpe"] == pytest.approx(one["input"]["mpjpe"], rel=1e-6)
 
 
 class SpyStore:

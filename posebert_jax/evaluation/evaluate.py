@@ -325,7 +325,7 @@ def evaluate_sequences(sequences: list[np.ndarray], skeleton: Skeleton, task: Ta
                        predict_fn=None, window: int = 16, model: SequenceModel | None = None,
                        roots: list[np.ndarray] | None = None,
                        methods=("input", "slerp", "savgol", "median", "posebert"),
-                       savgol_window: int = 9, savgol_order: int = 2,
+                       savgol_window: int = 9, savgol_order: int = 2, median_window: int = 5,
                        return_outputs: bool = False, full_metrics: bool = True) -> dict:
     """Metrics (mm, degrees) of every method in `methods` on clean (N, J, 3, 3) sequences.
 
@@ -348,7 +348,8 @@ def evaluate_sequences(sequences: list[np.ndarray], skeleton: Skeleton, task: Ta
             clean, root = model.place(clean, root)
         noisy, mask = make_task_input(clean, dataclasses.replace(task, seed=task.seed + i))
         for m, r in run_methods(noisy, mask, root, model=model, methods=methods,
-                                savgol_window=savgol_window, savgol_order=savgol_order).items():
+                                savgol_window=savgol_window, savgol_order=savgol_order,
+                                median_window=median_window).items():
             rows[m].append(r)
         gts.append(clean)
         masks.append(mask)

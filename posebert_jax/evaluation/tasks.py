@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Callable
 
 import numpy as np
 
@@ -101,20 +100,6 @@ def tune_baselines(store, model: SequenceModel | None = None, *, tasks=TASKS, ra
         place=None if model is None else model.place, budget=budget)
 
 
-@dataclasses.dataclass(frozen=True)
-class _Filtered:
-    """A baseline run on `evaluate_sequences`' model path (the same placement, draws and metrics
-    as the model's column): how a median window other than its default is scored."""
-    fn: Callable
-    base: SequenceModel | None
-
-    def place(self, rotmats, root):
-        return (rotmats, root) if self.base is None else self.base.place(rotmats, root)
-
-    def run(self, noisy, root, mask):
-        return self.fn(noisy, mask)
-
-
 def score_task(sequences, skeleton: Skeleton, task: TaskSpec, *, model: SequenceModel | None,
                roots=None, tuning: dict | None = None, methods=METHODS, name: str | None = None,
                full_metrics: bool = True, **kw) -> dict:
@@ -122,18 +107,9 @@ def score_task(sequences, skeleton: Skeleton, task: TaskSpec, *, model: Sequence
     task.name; see `error_models`) from `tuning` (`tune_baselines`' result; None: defaults)."""
     name = name or task.name
     sg, med = params_for(tuning, name, "savgol"), params_for(tuning, name, "median")
-    own_median = "median" in methods and med != baseline_tuning.DEFAULTS["median"]
-    res = evaluate_sequences(sequences, skeleton, task, model=model, roots=roots,
-                             methods=tuple(m for m in methods if not (own_median and m == "median")),
-                             savgol_window=sg["window"], savgol_order=sg["order"],
-                             full_metrics=full_metrics, **kw)
-    if own_median:
-        filt = _Filtered(lambda x, m: baselines.median_filter_baseline(x, m, window=med["window"]),
-                         model)
-        res["median"] = evaluate_sequences(sequences, skeleton, task, model=filt, roots=roots,
-                                           methods=("posebert",),
-                                           full_metrics=full_metrics)["posebert"]
-    return res
+    return evaluate_sequences(sequences, skeleton, task, model=model, roots=roots, methods=methods,
+                              savgol_window=sg["window"], savgol_order=sg["order"],
+                              median_window=med["window"], full_metrics=full_metrics, **kw)
 
 
 def drop_curve(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=None,
