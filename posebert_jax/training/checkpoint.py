@@ -72,6 +72,12 @@ def _ocp():
     return ocp
 
 
+def host_copy(tree):
+    """A NumPy copy of every jax.Array leaf (the next step donates those buffers); NumPy leaves,
+    which nothing donates, are kept as they are."""
+    return jax.tree.map(lambda x: np.array(x) if isinstance(x, jax.Array) else x, tree)
+
+
 def _abstract(tree):
     return jax.tree.map(_ocp().utils.to_shape_dtype_struct, tree)
 
@@ -216,9 +222,8 @@ class RunCheckpointer:
             if step != self._queued_step:  # one step's writes in flight at most (bounded memory)
                 self.wait()
             self._queued_step = step
-            # A copy: the caller's buffers are donated to the next step while this is written.
-            host = jax.tree.map(lambda x: np.array(x, copy=True), state)
-            self._queue(self._write, step, host, run, config, best)
+            # the caller's buffers are donated to the next step while this is written
+            self._queue(self._write, step, host_copy(state), run, config, best)
             return self.folder(step, best=best)
         return self._write(step, state, run, config, best)
 

@@ -37,7 +37,7 @@ from posebert_jax.config.loading import save_config, to_dict
 from posebert_jax.config.sections import Config
 from posebert_jax.data.fingerprint import fingerprint_changes
 from posebert_jax.training import parallel
-from posebert_jax.training.checkpoint import CheckpointError, RunCheckpointer, verify
+from posebert_jax.training.checkpoint import CheckpointError, RunCheckpointer, host_copy, verify
 from posebert_jax.training.step import TrainState
 from posebert_jax.training.workdir import METRICS_NAME, MetricsLog, read_metrics, truncate_metrics
 
@@ -330,7 +330,7 @@ class RunBook:
             TrainState(state.params_of(k), state.opt_state_of(k), self.loop.step))
         run = {"loop": self.loop.to_json(), "iterator": self.data_iter.get_state()}
         if best and self.defer_best:  # a copy: the next step donates these buffers
-            self.best_pending = (self.loop.step, jax.tree.map(np.array, tree), run)
+            self.best_pending = (self.loop.step, host_copy(tree), run)
             return
         if not best:
             self.saved_step = self.loop.step
