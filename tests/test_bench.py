@@ -147,7 +147,7 @@ def test_tiny_bench_run_writes_the_json_schema(tmp_path, capsys):
     # the plain-nnx-layers baseline and the peaks measured right before the case
     assert fp32["jax_nnx_ms_median"] > 0
     assert fp32["speedup_vs_nnx_layers"] == pytest.approx(
-        fp32["jax_nnx_ms_median"] / fp32["jax_ms_median"], rel=1e-2)
+        fp32["jax_nnx_ms_median"] / fp32["jax_ms_median"], rel=1e-2)  # 3 significant digits
     assert {"jax_fp32", "torch_fp32"} <= set(fp32["peaks_gflops"])
     # both fractions of one peak: the higher of the two libraries' fp32 matmul rates
     peak = max(fp32["peaks_gflops"]["jax_fp32"], fp32["peaks_gflops"]["torch_fp32"])
@@ -275,3 +275,9 @@ def test_gpu_check_script_runs_in_cpu_smoke_mode(tmp_path):
             r["jax_gflops"] / r["peak_gflops_used"], rel=1e-2, abs=6e-4)
     assert doc["data_windows_per_s"] > 0 and doc["step_consumes_windows_per_s"] > 0
     assert doc["host_pipeline_windows_per_s"] > 0 and doc["loop"]["jax_feed"] == "device"
+
+
+def test_ratios_keep_three_significant_digits():
+    """A small ratio keeps its digits (3 decimals once turned 0.0364 into 0.036)."""
+    from posebert_jax.bench.step import ratio
+    assert ratio(36.4046, 1000.0) == 0.0364 and ratio(2.0, 3.0) == 0.667 and ratio(5.0, 1.0) == 5.0

@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from posebert_jax.bench.step import bench_config
+from posebert_jax.bench.step import bench_config, ratio
 from posebert_jax.data.pipeline import train_batch_fn
 
 __all__ = ["TwinWindows", "TwinCollate", "loop_case", "format_loop_table"]
@@ -158,13 +158,13 @@ def loop_case(preset: str, B: int, T: int, *, steps: int = 20, warmup: int = 3,
                                    round_steps=round_steps, workers=torch_workers,
                                    torch_compile=torch_compile, threads=threads, seed=seed))
     j = rec["jax_loop"]["steps_per_s"]
-    rec["jax_loop_over_step"] = round(j / rec["jax_step"]["steps_per_s"], 3)
+    rec["jax_loop_over_step"] = ratio(j, rec["jax_step"]["steps_per_s"])
     for name in ("torch_loop", "torch_batched_loop", "torch_compiled_loop"):
         if name in rec:
-            rec[f"speedup_vs_{name}"] = round(j / rec[name]["steps_per_s"], 3)
+            rec[f"speedup_vs_{name}"] = ratio(j, rec[name]["steps_per_s"])
     if "torch_loop" in rec:
-        rec["torch_loop_over_step"] = round(rec["torch_loop"]["steps_per_s"]
-                                            / rec["torch_step"]["steps_per_s"], 3)
+        rec["torch_loop_over_step"] = ratio(rec["torch_loop"]["steps_per_s"],
+                                            rec["torch_step"]["steps_per_s"])
     return rec
 
 

@@ -16,6 +16,11 @@ from posebert_jax.bench.flops import train_step_flops, xla_flops
 from posebert_jax.bench.inputs import bench_skeleton, parse_size, random_batch, with_window
 
 
+def ratio(a: float, b: float) -> float:
+    """a / b to 3 significant digits (3 decimals would leave 0.036 of a 0.0364 ratio)."""
+    return float(f"{a / b:.3g}")
+
+
 def bench_config(preset: str, T: int, precision: str, overrides=()):
     """The preset's run config (plus "section.key=value" overrides) for window T at `precision`
     ("fp32" | "bf16": the model's dtype and train.precision), model sizes of the preset."""
@@ -118,13 +123,13 @@ def bench_case(preset: str, size: str, precision: str, *, steps: int, warmup: in
         rec[f"{name}_gflops"] = round(rec["analytic_gflop"] / (med / 1000), 1)
         rec[f"{name}_fraction_of_peak"] = round(rec[f"{name}_gflops"] / pk, 3) if pk else None
     if "torch" in times:
-        rec["speedup_vs_torch"] = round(rec["torch_ms_median"] / rec["jax_ms_median"], 3)
-        rec["speedup_vs_torch_cpu"] = round(rec["torch_cpu_ms_median"] / rec["jax_cpu_ms_median"], 3)
+        rec["speedup_vs_torch"] = ratio(rec["torch_ms_median"], rec["jax_ms_median"])
+        rec["speedup_vs_torch_cpu"] = ratio(rec["torch_cpu_ms_median"], rec["jax_cpu_ms_median"])
     if "torch_compiled" in times:
-        rec["speedup_vs_torch_compiled"] = round(rec["torch_compiled_ms_median"]
-                                                 / rec["jax_ms_median"], 3)
+        rec["speedup_vs_torch_compiled"] = ratio(rec["torch_compiled_ms_median"],
+                                                  rec["jax_ms_median"])
     if "jax_nnx" in times:
-        rec["speedup_vs_nnx_layers"] = round(rec["jax_nnx_ms_median"] / rec["jax_ms_median"], 3)
+        rec["speedup_vs_nnx_layers"] = ratio(rec["jax_nnx_ms_median"], rec["jax_ms_median"])
     rec["analytic_gflop"] = round(rec["analytic_gflop"], 3)
     rec["xla_gflop"] = None if xf is None else round(rec["xla_gflop"], 3)
     return rec
