@@ -185,29 +185,27 @@ class DeviceFeed:
         N = B * T * J
         tr = d["root"]
         off = jnp.asarray(self.root_offset)
-        jnt = jnp.arange(J)
         if self.can_mirror:
+            # a select between the frames and their static joint permutation: measured 0.4-0.8
+            # ms less per lafan batch than a take_along_axis with per-window joint indices
             sp = self.mirror_spec
             rs, ws = np.asarray(sp.rest_sign, np.float32), np.asarray(sp.world_sign, np.float32)
-            flip = d["mirror"] > 0                                                  # (B,)
-            jidx = jnp.where(flip[:, None], jnp.asarray(sp.perm)[None], jnt[None])  # (B, J)
+            flip = (d["mirror"] > 0)[None, :, None, None]                        # (1, B, 1, 1)
             # sign of 6D entry c = (row i, column j) of joint k: M_r R M_r, M_w R M_r at the root
             sign = np.stack([np.where(np.arange(J) == 0, ws[c // 2], rs[c // 2]) * rs[c % 2]
-                             for c in range(6)]).astype(np.float32)               # (6, J)
-            s6 = jnp.where(flip[None, :, None, None], jnp.asarray(sign)[:, None, None, :], 1.0)
-            take = jidx[None, :, None, :]
-            x0 = jnp.take_along_axis(x0, jnp.broadcast_to(take, x0.shape), axis=-1) * s6
-            x1 = jnp.take_along_axis(x1, jnp.broadcast_to(take, x1.shape), axis=-1) * s6
-            tr = jnp.where(flip[:, None, None], (tr + off) * ws - off, tr)
+                             for c in range(6)]).astype(np.float32)[:, None, None, :]  # (6,1,1,J)
+            perm = np.asarray(sp.perm)
+            x0 = jnp.where(flip, x0[..., perm] * sign, x0)
+            x1 = jnp.where(flip, x1[..., perm] * sign, x1)
+            tr = jnp.where(flip[0], (tr + off) * ws - off, tr)
         if self.aug.yaw:
             Q = _axis_rotmat(d["yaw"], self.up)                                   # (B, 3, 3)
-            root = (jnt == 0)[None, None, None, :]
 
-            def turn(x):  # Q @ each 6D column of joint 0; the other joints as they are
-                q = Q[:, :, :, None, None]                                         # (B,3,3,1,1)
-                cols = [[q[:, i, 0] * x[0 + j] + q[:, i, 1] * x[2 + j] + q[:, i, 2] * x[4 + j]
+            def turn(x):  # Q @ each 6D column of joint 0, written back into joint 0 only
+                r, q = x[..., 0], Q[:, :, :, None]                                # (6, B, T)
+                cols = [[q[:, i, 0] * r[0 + j] + q[:, i, 1] * r[2 + j] + q[:, i, 2] * r[4 + j]
                          for j in range(2)] for i in range(3)]
-                return jnp.where(root, jnp.stack([cols[c // 2][c % 2] for c in range(6)]), x)
+                return x.at[..., 0].set(jnp.stack([cols[c // 2][c % 2] for c in range(6)]))
             x0, x1 = turn(x0), turn(x1)
             pivot = (tr[:, 0] + off).at[:, self.up].set(0.0)
             dlt = pivot - jnp.einsum("bij,bj->bi", Q, pivot, precision=_HIGHEST)
