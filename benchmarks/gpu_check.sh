@@ -20,7 +20,9 @@ LIMIT=${GPU_CHECK_TIMEOUT_S:-450}   # the check itself; the installs come first
 echo "== $(date -u +%FT%TZ) $(uname -n): $($PY --version 2>&1)"
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 
-have() { "$PY" -c "import $1" >/dev/null 2>&1; }
+# which of these packages are absent, in one process (finding them without importing: one
+# import of jax alone takes seconds)
+absent() { "$PY" -c "import importlib.util as u, sys; print(*[m for m in sys.argv[1:] if u.find_spec(m) is None])" "$@" 2>/dev/null; }
 
 if [ "${GPU_CHECK_SKIP_INSTALL:-0}" = "1" ]; then
     echo "== install skipped (GPU_CHECK_SKIP_INSTALL=1)"
@@ -34,8 +36,8 @@ else
 fi
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 
-for m in jax flax optax grain numpy; do have "$m" || echo "MISSING: python package '$m' (pip install -e .)"; done
-have torch || echo "MISSING: torch (pip install -e '.[bench]'): the twin columns are left out"
+for m in $(absent jax flax optax grain numpy); do echo "MISSING: python package '$m' (pip install -e .)"; done
+[ -n "$(absent torch)" ] && echo "MISSING: torch (pip install -e '.[bench]'): the twin columns are left out"
 
 if [ "$SMOKE" = "0" ]; then
     plat=$("$PY" -c "import jax; print(jax.devices()[0].platform)" 2>/dev/null || echo none)

@@ -72,3 +72,29 @@ def test_one_program_builds_the_model():
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
     assert len(lowered) == 1
+
+
+@pytest.mark.parametrize("name", ["tiny", "bigru"])
+def test_initial_params_are_built_once_then_loaded(name, tmp_path, monkeypatch):
+    """`training.train.initial_params`: build_model's graph and values, bit for bit; the
+    constructor runs when the program is exported, and a later call (a later process) loads
+    the program and its graph without running it."""
+    from posebert_jax.training.train import initial_params
+    cfg = _model_config(name)
+    want_graph, want = nnx.split(build_model(cfg, nnx.Rngs(7)), nnx.Param)
+    cls, calls = ARCHITECTURES[cfg.arch], []
+    init = cls.__init__
+    monkeypatch.setattr(cls, "__init__", lambda self, *a, **k: (calls.append(1),
+                                                               init(self, *a, **k))[1])
+    for constructed in (1, 1):  # exported (traced once), then loaded: still once
+        graph, params = initial_params(cfg, 7, folder=tmp_path)
+        assert len(calls) == constructed and graph == want_graph
+        got, ref = jax.tree.leaves(params), jax.tree.leaves(want)
+        assert len(got) == len(ref) > 5
+        for a, b in zip(got, ref):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert len(list(tmp_path.glob(f"init_{cfg.arch}-*.exported"))) == 1
+    # another seed is another key argument of the same program, not another entry
+    _, other = initial_params(cfg, 8, folder=tmp_path)
+    assert len(calls) == 1 and not all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b
+                                       in zip(jax.tree.leaves(other), jax.tree.leaves(want)))

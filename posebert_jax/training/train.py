@@ -29,7 +29,7 @@ from posebert_jax.data.derived import resolve_model_config
 from posebert_jax.data.fingerprint import store_fingerprint
 from posebert_jax.data.store import MotionStore
 from posebert_jax.maths.kinematics import positions_root_at_origin
-from posebert_jax.models.build import build_model
+from posebert_jax.models.build import ARCHITECTURES, build_model
 from posebert_jax.training import device_batches, parallel
 from posebert_jax.training.checkpoint import CheckpointError, RunCheckpointer
 from posebert_jax.training.loop import RunBook, run_loop
@@ -39,10 +39,26 @@ from posebert_jax.training.step import (LossSettings, TrainState, eval_step, mak
                                         predict, train_step)
 from posebert_jax.training.workdir import WorkdirLock, read_metrics, refuse_linked_run_files
 
-__all__ = ["Trainer", "TrainState", "to_device", "make_val_batches", "train_and_evaluate",
+__all__ = ["initial_params", "Trainer", "TrainState", "to_device", "make_val_batches", "train_and_evaluate",
            "load_trained", "read_metrics"]
 
 log = logging.getLogger(__name__)
+
+
+def initial_params(model_cfg: PoseBERTConfig, seed: int, *, folder=...):
+    """(graphdef, params) of the model `models.build.build_model(model_cfg, nnx.Rngs(seed))`
+    builds, the same values bit for bit, from a persisted program: a warm start loads the
+    constructor's program and its graph instead of tracing and lowering it (~0.7 s of a
+    `lafan` start on a 2-core CPU). folder: `PersistentJit`'s (default: beside the
+    compilation cache)."""
+    if model_cfg.arch not in ARCHITECTURES:  # build_model's error, before anything is traced
+        build_model(model_cfg, nnx.Rngs(seed))
+    cls = ARCHITECTURES[model_cfg.arch]
+
+    def init(seed):  # the graph comes back as the output's static part (it pickles)
+        return nnx.split(cls(model_cfg, rngs=nnx.Rngs(jax.random.key(seed))), nnx.Param)
+    make = PersistentJit(init, static=model_cfg, name=f"init_{model_cfg.arch}", folder=folder)
+    return make(jnp.asarray(seed))  # int32: the key nnx.Rngs(seed) makes of a Python int
 
 
 class Trainer:
@@ -53,9 +69,8 @@ class Trainer:
         model_cfg = resolve_precision(cfg.train.precision, model_cfg,
                                       cfg.train.batch_size * cfg.data.window)
         self.model_cfg = model_cfg  # as computed with (train.precision resolved into .dtype)
-        model = build_model(model_cfg, nnx.Rngs(cfg.train.seed))  # model_cfg.arch picks it
         # The model holds only nnx.Param state (no RNG, no buffers): params is all of it.
-        self.graphdef, params = nnx.split(model, nnx.Param)
+        self.graphdef, params = initial_params(model_cfg, cfg.train.seed)  # .arch picks it
         self.tx = make_optimizer(cfg)
         self.init_params = params
         # Threefry (the default): the dropout key of step s is fold_in(key(seed), s), so a resumed
