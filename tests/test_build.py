@@ -75,10 +75,10 @@ def test_one_program_builds_the_model():
 
 
 @pytest.mark.parametrize("name", ["tiny", "bigru"])
-def test_initial_params_are_built_once_then_loaded(name, tmp_path, monkeypatch):
+def test_initial_params_are_built_once_then_loaded(name, tmp_path, monkeypatch, caplog):
     """`training.train.initial_params`: build_model's graph and values, bit for bit; the
-    constructor runs when the program is exported, and a later call (a later process) loads
-    the program and its graph without running it."""
+    constructor runs once, when its program is exported: a later call (a later process) loads
+    the values, a new seed runs the loaded program, a damaged values entry is computed again."""
     from posebert_jax.training.train import initial_params
     cfg = _model_config(name)
     want_graph, want = nnx.split(build_model(cfg, nnx.Rngs(7)), nnx.Param)
@@ -86,15 +86,25 @@ def test_initial_params_are_built_once_then_loaded(name, tmp_path, monkeypatch):
     init = cls.__init__
     monkeypatch.setattr(cls, "__init__", lambda self, *a, **k: (calls.append(1),
                                                                init(self, *a, **k))[1])
-    for constructed in (1, 1):  # exported (traced once), then loaded: still once
-        graph, params = initial_params(cfg, 7, folder=tmp_path)
-        assert len(calls) == constructed and graph == want_graph
-        got, ref = jax.tree.leaves(params), jax.tree.leaves(want)
+
+    def same(params, ref):
+        got, ref = jax.tree.leaves(params), jax.tree.leaves(ref)
         assert len(got) == len(ref) > 5
-        for a, b in zip(got, ref):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        return all(np.array_equal(np.asarray(a), np.asarray(b)) and a.dtype == b.dtype
+                   for a, b in zip(got, ref))
+    for _ in range(2):  # exported (traced once) and its values kept, then the values loaded
+        graph, params = initial_params(cfg, 7, folder=tmp_path)
+        assert len(calls) == 1 and graph == want_graph and same(params, want)
+        assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(params))
     assert len(list(tmp_path.glob(f"init_{cfg.arch}-*.exported"))) == 1
-    # another seed is another key argument of the same program, not another entry
+    (values,) = tmp_path.glob(f"init_{cfg.arch}_values-*.values")
+    # another seed: the same program (not traced again), other values
     _, other = initial_params(cfg, 8, folder=tmp_path)
-    assert len(calls) == 1 and not all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b
-                                       in zip(jax.tree.leaves(other), jax.tree.leaves(want)))
+    assert len(calls) == 1 and not same(other, want)
+    assert len(list(tmp_path.glob("*.values"))) == 2
+    values.write_bytes(values.read_bytes()[:100])  # damaged: computed again, with a warning
+    graph, params = initial_params(cfg, 7, folder=tmp_path)
+    assert graph == want_graph and same(params, want) and "unreadable persisted values" in caplog.text
+    caplog.clear()
+    assert same(initial_params(cfg, 7, folder=tmp_path)[1], want)  # and written again
+    assert "unreadable" not in caplog.text

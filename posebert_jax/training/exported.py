@@ -29,11 +29,12 @@ from pathlib import Path
 from typing import Any, Callable
 
 import jax
+import numpy as np
 
 from posebert_jax.common.files import atomic_write
 from posebert_jax.training.compile_cache import cache_dir
 
-__all__ = ["PersistentJit", "exported_dir", "MAX_ENTRIES"]
+__all__ = ["PersistentJit", "persisted_tree", "exported_dir", "MAX_ENTRIES"]
 
 log = logging.getLogger(__name__)
 FORMAT = 1
@@ -92,6 +93,17 @@ def _fingerprint(static: Any) -> bytes:
     if isinstance(static, str):
         return static.encode()
     return pickle.dumps(static, protocol=4)  # full contents (a repr would elide big arrays)
+
+
+def _entry_hash(static: bytes, name: str, *more: str) -> str:
+    """An entry's name: everything a persisted program or value depends on besides `more`."""
+    device = jax.devices()[0]
+    h = hashlib.sha256(static)
+    for part in [f"format={FORMAT}", *_versions(), _source_hash(), name,
+                 f"{device.platform}:{device.device_kind}:{jax.device_count()}",
+                 *_trace_options(), *more]:
+        h.update(b"\0" + part.encode())
+    return h.hexdigest()[:32]
 
 
 def _signature(leaves) -> tuple:
@@ -186,15 +198,8 @@ class PersistentJit:
 
     def _entry_hash(self, key) -> str:
         in_tree, signature = key
-        device = jax.devices()[0]
-        parts = [f"format={FORMAT}", *_versions(), _source_hash(), self.name,
-                 f"{device.platform}:{device.device_kind}:{jax.device_count()}",
-                 *_trace_options(), f"donate={self.donate_argnums}", str(in_tree),
-                 repr(signature)]
-        h = hashlib.sha256(self._static)
-        for part in parts:
-            h.update(b"\0" + part.encode())
-        return h.hexdigest()[:32]
+        return _entry_hash(self._static, self.name, f"donate={self.donate_argnums}",
+                           str(in_tree), repr(signature))
 
     def _load(self, path: Path) -> dict | None:
         try:
@@ -245,14 +250,59 @@ class PersistentJit:
         return run
 
 
-def _prune(folder: Path) -> None:
+VALUES_SUFFIX = ".values"
+MAX_VALUE_ENTRIES = 16
+MAX_VALUE_BYTES = 64 * 2**20
+
+
+def persisted_tree(name: str, static: Any, compute: Callable[[], Any], *,
+                   folder: Path | str | None | object = ...) -> Any:
+    """`compute()` (a pytree of arrays that is a pure function of this package's code, the
+    library versions, the backend and `static`), kept on disk beside the persisted programs: a
+    later process loads it instead of computing it. For a model's initial parameters: loading
+    them costs ~10 ms, computing them means loading and running the constructor's program
+    (~0.6 s for `lafan` on a 2-core CPU). Leaves come back as device arrays; a tree above
+    MAX_VALUE_BYTES is not kept; an unreadable entry is computed and written again. Off as the
+    programs are (no folder, POSEBERT_JAX_COMPILE_CACHE=0)."""
+    folder = exported_dir() if folder is ... else folder
+    if folder is None:
+        return compute()
+    path = Path(folder) / f"{name}-{_entry_hash(_fingerprint(static), name)}{VALUES_SUFFIX}"
+    try:
+        entry = pickle.loads(path.read_bytes())
+        if entry.get("format") != FORMAT:
+            raise ValueError(f"format {entry.get('format')!r}, expected {FORMAT}")
+        out = jax.tree.unflatten(entry["tree"], [jax.device_put(x) for x in entry["leaves"]])
+        os.utime(path)
+        return out
+    except FileNotFoundError:
+        pass
+    except Exception as e:  # a foreign or damaged file: computed again and written over
+        log.warning("%s: unreadable persisted values %s (%s: %s); computing them again", name,
+                    path, type(e).__name__, e)
+    out = compute()
+    leaves, tree = jax.tree.flatten(out)
+    host = [np.asarray(x) for x in leaves]
+    if sum(x.nbytes for x in host) <= MAX_VALUE_BYTES:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(path, pickle.dumps({"format": FORMAT, "name": name, "tree": tree,
+                                             "leaves": host}, protocol=4))
+            _prune(path.parent, VALUES_SUFFIX, MAX_VALUE_ENTRIES)
+        except Exception as e:  # not kept: the next process computes them again
+            log.warning("%s: values not persisted (%s: %s)", name, type(e).__name__, e)
+    return out
+
+
+def _prune(folder: Path, suffix: str = SUFFIX, keep: int | None = None) -> None:
+    keep = MAX_ENTRIES if keep is None else keep
     entries = []
-    for path in folder.glob(f"*{SUFFIX}"):
+    for path in folder.glob(f"*{suffix}"):
         try:
             entries.append((path.stat().st_mtime, path))
         except OSError:  # another process removed it first
             pass
-    for _, old in sorted(entries, reverse=True)[MAX_ENTRIES:]:
+    for _, old in sorted(entries, reverse=True)[keep:]:
         try:
             old.unlink()
         except OSError:  # another process removed it first

@@ -33,7 +33,7 @@ from posebert_jax.models.build import ARCHITECTURES, build_model
 from posebert_jax.training import device_batches, parallel
 from posebert_jax.training.checkpoint import CheckpointError, RunCheckpointer
 from posebert_jax.training.loop import RunBook, run_loop
-from posebert_jax.training.exported import PersistentJit
+from posebert_jax.training.exported import PersistentJit, persisted_tree
 from posebert_jax.training.precision import resolve_precision
 from posebert_jax.training.step import (LossSettings, TrainState, eval_step, make_optimizer,
                                         predict, train_step)
@@ -47,18 +47,21 @@ log = logging.getLogger(__name__)
 
 def initial_params(model_cfg: PoseBERTConfig, seed: int, *, folder=...):
     """(graphdef, params) of the model `models.build.build_model(model_cfg, nnx.Rngs(seed))`
-    builds, the same values bit for bit, from a persisted program: a warm start loads the
-    constructor's program and its graph instead of tracing and lowering it (~0.7 s of a
-    `lafan` start on a 2-core CPU). folder: `PersistentJit`'s (default: beside the
-    compilation cache)."""
+    builds, the same values bit for bit. Persisted (`exported`): a warm start loads the values
+    and the graph (~10 ms) instead of tracing, lowering and running the constructor (~1 s for
+    `lafan` on a 2-core CPU); a new seed runs the constructor's persisted program. folder:
+    where both live (default: beside the compilation cache)."""
     if model_cfg.arch not in ARCHITECTURES:  # build_model's error, before anything is traced
         build_model(model_cfg, nnx.Rngs(seed))
     cls = ARCHITECTURES[model_cfg.arch]
 
     def init(seed):  # the graph comes back as the output's static part (it pickles)
         return nnx.split(cls(model_cfg, rngs=nnx.Rngs(jax.random.key(seed))), nnx.Param)
-    make = PersistentJit(init, static=model_cfg, name=f"init_{model_cfg.arch}", folder=folder)
-    return make(jnp.asarray(seed))  # int32: the key nnx.Rngs(seed) makes of a Python int
+    name = f"init_{model_cfg.arch}"
+    make = PersistentJit(init, static=model_cfg, name=name, folder=folder)
+    # int32: the key nnx.Rngs(seed) makes of a Python int
+    return persisted_tree(f"{name}_values", (model_cfg, int(seed)),
+                          lambda: make(jnp.asarray(seed)), folder=folder)
 
 
 class Trainer:
