@@ -92,8 +92,9 @@ class Trainer:
             partial(eval_step, self.graphdef, self.loss, params), stacked))
         self._val = None  # (the validation batches, stacked)
         self.predict = jax.jit(partial(predict, self.graphdef))
-        self._init_state = PersistentJit(lambda p: (jax.tree.map(jnp.copy, p), self.tx.init(p)),
-                                         static=(to_dict(cfg), model_cfg), name="init_state")
+        # a plain jit: as a persisted program, lowering the loaded call of its ~250 leaves took
+        # longer (0.33 s) than tracing and lowering the function (0.23 s)
+        self._init_state = jax.jit(lambda p: (jax.tree.map(jnp.copy, p), self.tx.init(p)))
 
     def init_state(self) -> TrainState:
         """A fresh copy of the initial parameters and their optimizer state: one program (one
