@@ -280,9 +280,12 @@ def persisted_tree(name: str, static: Any, compute: Callable[[], Any], *,
     except Exception as e:  # a foreign or damaged file: computed again and written over
         log.warning("%s: unreadable persisted values %s (%s: %s); computing them again", name,
                     path, type(e).__name__, e)
-    out = compute()
-    leaves, tree = jax.tree.flatten(out)
+    leaves, tree = jax.tree.flatten(compute())
     host = [np.asarray(x) for x in leaves]
+    # returned as a later process gets them (device_put of NumPy arrays): arrays made by a
+    # program are committed to their device, and a jit called on them is another program than
+    # one called on the loaded ones (measured: the first warm `train` compiled its step again)
+    out = jax.tree.unflatten(tree, [jax.device_put(x) for x in host])
     if sum(x.nbytes for x in host) <= MAX_VALUE_BYTES:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)

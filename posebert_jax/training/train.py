@@ -93,8 +93,13 @@ class Trainer:
         self._val = None  # (the validation batches, stacked)
         self.predict = jax.jit(partial(predict, self.graphdef))
         # a plain jit: as a persisted program, lowering the loaded call of its ~250 leaves took
-        # longer (0.33 s) than tracing and lowering the function (0.23 s)
-        self._init_state = jax.jit(lambda p: (jax.tree.map(jnp.copy, p), self.tx.init(p)))
+        # longer (0.33 s) than tracing and lowering the function (0.23 s). Its outputs are
+        # committed to the device, as the step's are: the step called on uncommitted arrays is
+        # another lowering (and another 1.3 s executable to load at a warm start) than the one
+        # every later step uses
+        self._init_state = jax.jit(
+            lambda p: (jax.tree.map(jnp.copy, p), self.tx.init(p)),
+            out_shardings=jax.sharding.SingleDeviceSharding(jax.local_devices()[0]))
 
     def init_state(self) -> TrainState:
         """A fresh copy of the initial parameters and their optimizer state: one program (one
