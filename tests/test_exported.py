@@ -188,6 +188,38 @@ def test_old_entries_are_pruned(tmp_path, monkeypatch):
     assert set(tmp_path.glob("*.exported")) == {made[3], made[0]}
 
 
+def test_persisted_values_are_kept_loaded_and_pruned_apart_from_programs(tmp_path, monkeypatch):
+    """persisted_tree: computed once, then loaded (equal, as device arrays); beyond
+    MAX_VALUE_ENTRIES the least recently used values go, and the prune never touches a program
+    entry or any other file in the folder."""
+    monkeypatch.setattr(exported_mod, "MAX_VALUE_ENTRIES", 2)
+    PersistentJit(lambda v: v + 1, static="prog", name="f", folder=tmp_path)(jnp.arange(3.0))
+    (program,) = tmp_path.glob("*.exported")
+    other = tmp_path / "notes.values.txt"
+    other.write_text("not ours")
+    calls = []
+
+    def compute(k):
+        calls.append(k)
+        return {"a": jnp.full((2,), float(k)), "b": (jnp.arange(k + 1),)}
+    made = []
+    for k in range(3):
+        before = set(tmp_path.glob("*.values"))
+        got = exported_mod.persisted_tree("v", k, lambda: compute(k), folder=tmp_path)
+        (new,) = set(tmp_path.glob("*.values")) - before
+        os.utime(new, (1000 + k, 1000 + k))
+        made.append(new)
+        again = exported_mod.persisted_tree("v", k, lambda: compute(k), folder=tmp_path)
+        assert calls == list(range(k + 1))  # the second call loaded it
+        assert jax.tree.structure(again) == jax.tree.structure(got)
+        for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(got)):
+            assert isinstance(a, jax.Array)
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        os.utime(new, (1000 + k, 1000 + k))  # the load refreshed it; keep the order by k
+    assert set(tmp_path.glob("*.values")) == {made[1], made[2]}
+    assert program.exists() and other.read_text() == "not ours"
+
+
 def test_inside_a_trace_it_is_the_plain_jit(tmp_path, caplog):
     f = PersistentJit(lambda x: x * 2, static="f", name="f", folder=tmp_path)
     with caplog.at_level(logging.WARNING, logger=exported_mod.__name__):

@@ -11,10 +11,18 @@ from posebert_jax.config.sections import PoseBERTConfig
 from posebert_jax.models.bigru import BiGRU
 from posebert_jax.models.posebert import PoseBERT
 
-__all__ = ["ARCHITECTURES", "build_model", "count_params"]
+__all__ = ["ARCHITECTURES", "architecture", "build_model", "count_params"]
 
 # cfg.arch -> model class; every class takes (cfg, *, rngs) and has PoseBERT's call contract
 ARCHITECTURES = {"posebert": PoseBERT, "bigru": BiGRU}
+
+
+def architecture(cfg: PoseBERTConfig) -> type[nnx.Module]:
+    """The model class `cfg.arch` names, or a ValueError listing the known ones."""
+    if cfg.arch not in ARCHITECTURES:
+        raise ValueError(f"posebert_jax/models/build.py: unknown model.arch {cfg.arch!r}; "
+                         f"one of {sorted(ARCHITECTURES)}")
+    return ARCHITECTURES[cfg.arch]
 
 
 def build_model(cfg: PoseBERTConfig, rngs: nnx.Rngs) -> nnx.Module:
@@ -25,10 +33,7 @@ def build_model(cfg: PoseBERTConfig, rngs: nnx.Rngs) -> nnx.Module:
     ~50 small programs to compile or load from the cache at every start. The values are the
     eager ones, bit for bit (threefry draws and the initialisers' arithmetic do not change
     under jit; tests/test_build.py)."""
-    if cfg.arch not in ARCHITECTURES:
-        raise ValueError(f"posebert_jax/models/build.py: unknown model.arch {cfg.arch!r}; "
-                         f"one of {sorted(ARCHITECTURES)}")
-    cls = ARCHITECTURES[cfg.arch]
+    cls = architecture(cfg)
     return nnx.jit(lambda r: cls(cfg, rngs=r))(rngs)
 
 

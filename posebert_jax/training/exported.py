@@ -106,6 +106,29 @@ def _entry_hash(static: bytes, name: str, *more: str) -> str:
     return h.hexdigest()[:32]
 
 
+def _load_entry(path: Path, name: str, what: str, redo: str) -> dict | None:
+    """The pickled entry at `path` (its use time refreshed: least recently used goes first in
+    `_prune`), or None when there is none or it is unreadable (a foreign or damaged file: logged,
+    then made again over it)."""
+    try:
+        blob = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    try:
+        entry = pickle.loads(blob)
+        if entry.get("format") != FORMAT:
+            raise ValueError(f"format {entry.get('format')!r}, expected {FORMAT}")
+    except Exception as e:
+        log.warning("%s: unreadable persisted %s %s (%s: %s); %s", name, what, path,
+                    type(e).__name__, e, redo)
+        return None
+    try:
+        os.utime(path)
+    except OSError:
+        pass
+    return entry
+
+
 def _signature(leaves) -> tuple:
     return tuple((x.shape, x.dtype, x.weak_type) for x in leaves)
 
@@ -163,7 +186,7 @@ class PersistentJit:
                 return self._plain
             folder = Path(folder)
             path = folder / f"{self.name}-{self._entry_hash(key)}{SUFFIX}"
-            entry = self._load(path)
+            entry = _load_entry(path, self.name, "program", "exporting it again")
             source = "loaded"
             if entry is None:
                 entry, source = self._export(in_tree, leaves), "exported"
@@ -201,24 +224,6 @@ class PersistentJit:
         return _entry_hash(self._static, self.name, f"donate={self.donate_argnums}",
                            str(in_tree), repr(signature))
 
-    def _load(self, path: Path) -> dict | None:
-        try:
-            blob = path.read_bytes()
-        except FileNotFoundError:
-            return None
-        try:
-            entry = pickle.loads(blob)
-            if entry.get("format") != FORMAT:
-                raise ValueError(f"format {entry.get('format')!r}, expected {FORMAT}")
-        except Exception as e:  # a foreign or damaged file: export again over it
-            log.warning("%s: unreadable persisted program %s (%s: %s); exporting it again",
-                        self.name, path, type(e).__name__, e)
-            return None
-        try:
-            os.utime(path)  # least recently used goes first in _prune
-        except OSError:
-            pass
-        return entry
 
     def _export(self, in_tree, leaves) -> dict:
         """Exports `fn` over the flat leaves: the exported calling convention then holds only
@@ -268,18 +273,9 @@ def persisted_tree(name: str, static: Any, compute: Callable[[], Any], *,
     if folder is None:
         return compute()
     path = Path(folder) / f"{name}-{_entry_hash(_fingerprint(static), name)}{VALUES_SUFFIX}"
-    try:
-        entry = pickle.loads(path.read_bytes())
-        if entry.get("format") != FORMAT:
-            raise ValueError(f"format {entry.get('format')!r}, expected {FORMAT}")
-        out = jax.tree.unflatten(entry["tree"], [jax.device_put(x) for x in entry["leaves"]])
-        os.utime(path)
-        return out
-    except FileNotFoundError:
-        pass
-    except Exception as e:  # a foreign or damaged file: computed again and written over
-        log.warning("%s: unreadable persisted values %s (%s: %s); computing them again", name,
-                    path, type(e).__name__, e)
+    entry = _load_entry(path, name, "values", "computing them again")
+    if entry is not None:
+        return jax.tree.unflatten(entry["tree"], [jax.device_put(x) for x in entry["leaves"]])
     leaves, tree = jax.tree.flatten(compute())
     host = [np.asarray(x) for x in leaves]
     # returned as a later process gets them (device_put of NumPy arrays): arrays made by a

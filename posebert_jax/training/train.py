@@ -29,7 +29,7 @@ from posebert_jax.data.derived import resolve_model_config
 from posebert_jax.data.fingerprint import store_fingerprint
 from posebert_jax.data.store import MotionStore
 from posebert_jax.maths.kinematics import positions_root_at_origin
-from posebert_jax.models.build import ARCHITECTURES, build_model
+from posebert_jax.models.build import architecture
 from posebert_jax.training import device_batches, parallel
 from posebert_jax.training.checkpoint import CheckpointError, RunCheckpointer
 from posebert_jax.training.loop import RunBook, run_loop
@@ -39,8 +39,8 @@ from posebert_jax.training.step import (LossSettings, TrainState, eval_step, mak
                                         predict, train_step)
 from posebert_jax.training.workdir import WorkdirLock, read_metrics, refuse_linked_run_files
 
-__all__ = ["initial_params", "Trainer", "TrainState", "to_device", "make_val_batches", "train_and_evaluate",
-           "load_trained", "read_metrics"]
+__all__ = ["initial_params", "Trainer", "TrainState", "to_device", "make_val_batches",
+           "train_and_evaluate", "load_trained", "read_metrics"]
 
 log = logging.getLogger(__name__)
 
@@ -51,9 +51,7 @@ def initial_params(model_cfg: PoseBERTConfig, seed: int, *, folder=...):
     and the graph (~10 ms) instead of tracing, lowering and running the constructor (~1 s for
     `lafan` on a 2-core CPU); a new seed runs the constructor's persisted program. folder:
     where both live (default: beside the compilation cache)."""
-    if model_cfg.arch not in ARCHITECTURES:  # build_model's error, before anything is traced
-        build_model(model_cfg, nnx.Rngs(seed))
-    cls = ARCHITECTURES[model_cfg.arch]
+    cls = architecture(model_cfg)
 
     def init(seed):  # the graph comes back as the output's static part (it pickles)
         return nnx.split(cls(model_cfg, rngs=nnx.Rngs(jax.random.key(seed))), nnx.Param)
