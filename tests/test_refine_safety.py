@@ -176,12 +176,17 @@ def test_noise_fallback_weights_at_below_and_above_each_threshold(noise, a_keep,
     out, _ = smooth_motion(rng, 40, J, speed=0.3)
     visible = np.ones(40, bool)
     visible[[5, 17, 18, 30]] = False
-    got = _noise_fallback(out, rot, visible, noise, RefineOptions())
+    # the thresholds written out (the defaults are tuned on validation and may move); the two
+    # SG filters at other (window, order) than the baseline's (9, 2), each where it acts
+    opts = RefineOptions(keep_below=0.006, blend_below=0.012, smooth_above=0.04,
+                         low_noise_sg_weight=1.0, low_sg_window=13, low_sg_order=3,
+                         high_sg_window=7, high_sg_order=1)
+    got = _noise_fallback(out, rot, visible, noise, opts)
     v = visible[:, None, None, None]
-    sg_in = savgol_baseline(rot, visible).astype(np.float64)
+    sg_in = savgol_baseline(rot, visible, window=13, order=3).astype(np.float64)
     low = np.where(v, sg_in, out)
     first = np.where(v, _lerp_ref(rot.astype(np.float64), low, a_keep), out)
-    ref = _lerp_ref(first, savgol_baseline(out).astype(np.float64), a_smooth)
+    ref = _lerp_ref(first, savgol_baseline(out, window=7, order=1).astype(np.float64), a_smooth)
     np.testing.assert_allclose(got, ref, atol=2e-5)
     if a_keep == 0.0 and a_smooth == 0.0:      # clean: the observed frames exactly as given
         np.testing.assert_array_equal(got[visible], rot[visible])

@@ -164,3 +164,10 @@ def test_the_sweeps_baseline_columns_are_tuned_on_validation(tmp_path):
                              savgol_order=sg["order"])["savgol"]
     assert scores["val_denoise"]["savgol"]["mpjpe"] == pytest.approx(ref["mpjpe"], rel=1e-6)
     assert tuned["mpjpe"] <= tuned["default"]["mpjpe"] + 1e-9
+
+
+def test_refines_knob_search_tunes_on_validation_and_refuses_the_test_split():
+    mod = _load(ROOT / "benchmarks" / "tune_refine.py")
+    assert mod.build_parser().parse_args(["--model", "x"]).split == "val"
+    with pytest.raises(SystemExit, match="not the test split"):
+        mod.main(["--model", "nowhere", "--split", "test"])   # refused before any model loads

@@ -220,8 +220,8 @@ def tune_error_models(sequences, skeleton, error_models: dict, *, split: str,
 def check_tuning_split(split: str, where) -> None:
     """Refuses to tune on the test split (it is for the final report only)."""
     if split == "test":
-        raise ValueError(f"{where}: baselines are tuned on validation data, not on the test "
-                         "split (it is for the final report only)")
+        raise ValueError(f"{where}: tuning reads validation data, not the test split (it is "
+                         "for the final report only)")
 
 
 def tune_on_store(store, error_models: dict, *, split: str = "val", place: Callable | None = None,

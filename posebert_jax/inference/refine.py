@@ -25,11 +25,12 @@ The pipeline (`refine_rotmats`), each step measured in benchmarks/refine_robustn
 4. inside long gaps the output is blended towards the slerp interpolation with the distance
    from the nearest observed frame (model near the edges, interpolation deep inside);
 5. noise fallback (`RefineOptions.noise_fallback`), by the clip's estimated noise level s
-   (`estimate_noise_level`; thresholds chosen on the LAFAN1 val split with a 2000-step model):
-   s < 0.006 rad (clean) keeps observed frames as given; around 0.01 rad observed frames get
-   SG of the input (a model trained on 0 / 0.05 rad noise is not better than SG there: its
-   visible-frame gate takes such input for clean); from 0.04 rad on, SG of the model's output
-   (the model removes most noise and outliers, SG the frame-to-frame jitter left); linear ramps
+   (`estimate_noise_level`; thresholds and filters chosen on the LAFAN1 validation split,
+   `benchmarks/tune_refine.py`): s < 0.006 rad (clean) keeps observed frames as given; from
+   0.012 rad observed frames get 0.7 SG(input) + 0.3 model (a model trained on 0 / 0.05 rad
+   noise is not better than SG there: its visible-frame gate takes such input for clean); from
+   0.03 rad on, SG of the model's output (the model removes most noise and outliers, SG the
+   frame-to-frame jitter left); linear ramps
    between. Missing frames always come from the model.
 """
 from __future__ import annotations
@@ -50,6 +51,7 @@ from posebert_jax.common.files import atomic_write
 from posebert_jax.maths.np_rotations import rotmat_to_sixd, sixd_to_rotmat, slerp_rotmat
 
 __all__ = ["RefineError", "RefineModel", "RefineOptions", "load_refine_model", "refine_rotmats",
+           "model_stage", "finish_refine", "ModelStage",
            "refine_file", "gap_structure", "detect_outliers",
            "estimate_noise_level"]
 
@@ -88,9 +90,23 @@ class RefineOptions:
     noise_fallback: bool = True       # combine with Savitzky-Golay by the estimated noise level:
     keep_below: float = 0.006         #   below: observed frames kept as they are (clean input)
     blend_below: float = 0.012        #   up to: ramp to SG(input) on observed frames
-    smooth_above: float = 0.04        #   from:  SG(model output) everywhere (ramped in between)
-    low_noise_sg_weight: float = 1.0  #   SG(input)'s share there (the rest: the model)
+    smooth_above: float = 0.03        #   from:  SG(model output) everywhere (ramped in between)
+    low_noise_sg_weight: float = 0.7  #   SG(input)'s share there (the rest: the model)
+    low_sg_window: int = 15           # SG (window, order) of the input at low noise ...
+    low_sg_order: int = 3
+    high_sg_window: int = 17          # ... and of the model output at high noise
+    high_sg_order: int = 3
+    # The fallback's values above: chosen on the LAFAN1 validation split over the 3 seed models
+    # of the README's refine table (benchmarks/tune_refine.py, 20 trials, every error model of
+    # benchmarks/refine_robustness.py; geometric mean of 1 mm + MPJPE 0.940x the previous
+    # values'), never on the test split.
     batch_size: int = 256
+
+    # The knobs that act after the model has run (`finish_refine`): a search over them
+    # (`inference.refine_tuning`) runs the model once per clip.
+    FINISHING = ("noise_fallback", "keep_below", "blend_below", "smooth_above",
+                 "low_noise_sg_weight", "low_sg_window", "low_sg_order", "high_sg_window",
+                 "high_sg_order", "blend_start", "blend_end")
 
 
 # ------------------------------------------------------------------------------ model loading
@@ -240,11 +256,13 @@ def _noise_fallback(out, rot, visible, noise, o: RefineOptions) -> np.ndarray:
     res = out
     if a_smooth < 1.0:
         given = np.where(v[..., None, None], rot, out)
-        low = _lerp6(out, baselines.savgol_baseline(rot, visible), o.low_noise_sg_weight)
+        low = _lerp6(out, baselines.savgol_baseline(rot, visible, o.low_sg_window, o.low_sg_order),
+                     o.low_noise_sg_weight)
         low = np.where(v[..., None, None], low, out)
         res = given if a_keep == 0.0 else _lerp6(given, low, a_keep) if a_keep < 1.0 else low
     if a_smooth > 0.0:
-        high = baselines.savgol_baseline(out).astype(np.float32)
+        high = baselines.savgol_baseline(out, None, o.high_sg_window,
+                                         o.high_sg_order).astype(np.float32)
         res = _lerp6(res, high, a_smooth) if a_smooth < 1.0 else high
     return res
 
@@ -256,14 +274,25 @@ def _blend_weight(dist: np.ndarray, long: np.ndarray, start: float, end: float) 
     return np.where(long, ramp, 0.0)
 
 
-def refine_rotmats(model: RefineModel, rotmats: np.ndarray, visible: np.ndarray,
-                   options: RefineOptions = RefineOptions()) -> tuple[np.ndarray, dict]:
-    """The refine pipeline on local rotations (see the module docstring).
+@dataclasses.dataclass(frozen=True)
+class ModelStage:
+    """What `refine_rotmats` has before its finishing steps (noise fallback, long-gap blend):
+    the model has run. `finish_refine` turns it into the result for any finishing options."""
+    rot: np.ndarray       # (F, J, 3, 3) the input, identity on missing frames
+    visible: np.ndarray   # (F,) observed and not an outlier
+    outliers: np.ndarray  # (F,) frames dropped as outliers
+    long: np.ndarray      # (F,) frames inside gaps longer than long_gap
+    dist: np.ndarray      # (F,) frames to the nearest observed frame
+    interp: np.ndarray    # (F, J, 3, 3) slerp fill of the missing frames
+    out: np.ndarray       # (F, J, 3, 3) the model's output
+    noise: float          # estimate_noise_level on the observed frames
+    window: int
+    cost: dict
 
-    rotmats (F, J, 3, 3) (values of missing frames ignored), visible (F,) bool with at least one
-    True -> (refined (F, J, 3, 3) float32, info dict: outliers, long-gap frames, noise estimate,
-    model seconds and ms per frame).
-    """
+
+def model_stage(model: RefineModel, rotmats: np.ndarray, visible: np.ndarray,
+                options: RefineOptions = RefineOptions()) -> ModelStage:
+    """Steps 1-3 of the pipeline (outliers, long-gap prefill, the model on windows)."""
     F, J = rotmats.shape[:2]
     visible = np.asarray(visible, bool).copy()
     rot = np.where(visible[:, None, None, None], rotmats, np.eye(3, dtype=np.float32)).astype(
@@ -281,19 +310,39 @@ def refine_rotmats(model: RefineModel, rotmats: np.ndarray, visible: np.ndarray,
     seen = visible | long                 # long gaps shown to the model as their slerp
     inputs = (rotmat_to_sixd(interp).reshape(F, J * 6) * seen[:, None]).astype(np.float32)
     res, cost = _timed_windows(model, inputs, seen.astype(np.float32), options.batch_size)
-    out = np.asarray(res["rotmats"], np.float32)
-    noise = estimate_noise_level(rot, visible)
+    return ModelStage(rot, visible, outliers, long, dist, interp,
+                      np.asarray(res["rotmats"], np.float32), estimate_noise_level(rot, visible),
+                      T, cost)
+
+
+def finish_refine(stage: ModelStage, options: RefineOptions = RefineOptions()
+                  ) -> tuple[np.ndarray, dict]:
+    """Steps 4-5 (noise fallback, long-gap blend) on a `model_stage`: only the FINISHING
+    options act here."""
+    out, F, J = stage.out, *stage.out.shape[:2]
     if options.noise_fallback:
-        out = _noise_fallback(out, rot, visible, noise, options)
+        out = _noise_fallback(out, stage.rot, stage.visible, stage.noise, options)
+    T = stage.window
     start = options.blend_start if options.blend_start is not None else T / 4
     end = options.blend_end if options.blend_end is not None else T / 2
-    w = _blend_weight(dist, long, start, end)
+    w = _blend_weight(stage.dist, stage.long, start, end)
     if np.any(w > 0):
-        out = slerp_rotmat(out, interp, np.broadcast_to(w[:, None], (F, J))).astype(np.float32)
-    info = {"frames": F, "observed": int(visible.sum()), "outliers": int(outliers.sum()),
-            "long_gap_frames": int(long.sum()), "noise_estimate_rad": noise,
-            "noise_fallback": bool(options.noise_fallback), **cost}
+        out = slerp_rotmat(out, stage.interp, np.broadcast_to(w[:, None], (F, J))).astype(np.float32)
+    info = {"frames": F, "observed": int(stage.visible.sum()), "outliers": int(stage.outliers.sum()),
+            "long_gap_frames": int(stage.long.sum()), "noise_estimate_rad": stage.noise,
+            "noise_fallback": bool(options.noise_fallback), **stage.cost}
     return out, info
+
+
+def refine_rotmats(model: RefineModel, rotmats: np.ndarray, visible: np.ndarray,
+                   options: RefineOptions = RefineOptions()) -> tuple[np.ndarray, dict]:
+    """The refine pipeline on local rotations (see the module docstring).
+
+    rotmats (F, J, 3, 3) (values of missing frames ignored), visible (F,) bool with at least one
+    True -> (refined (F, J, 3, 3) float32, info dict: outliers, long-gap frames, noise estimate,
+    model seconds and ms per frame).
+    """
+    return finish_refine(model_stage(model, rotmats, visible, options), options)
 
 
 # ------------------------------------------------------------------------------ file reading
