@@ -25,7 +25,7 @@ _PUBLIC = {
     "train": ("posebert_jax.training.train", "train_and_evaluate"),
     "load_trained": ("posebert_jax.training.train", "load_trained"),
     "load_model": ("posebert_jax.inference.export", "load_model"),
-    "refine": ("posebert_jax.inference.refine", "refine_file"),
+    "refine": ("posebert_jax.inference.refine_files", "refine_file"),
     "refine_rotmats": ("posebert_jax.inference.refine", "refine_rotmats"),
     "StreamingRefiner": ("posebert_jax.inference.streaming", "StreamingRefiner"),
 }

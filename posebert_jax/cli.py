@@ -126,7 +126,7 @@ def cmd_bench(args) -> int:
 
 
 def cmd_refine(args) -> int:
-    from posebert_jax.inference.refine import run_cli
+    from posebert_jax.inference.refine_files import run_cli
     return run_cli(args)
 
 
@@ -278,7 +278,7 @@ def _evaluate_args(p):
 
 
 def _refine_args(p):
-    from posebert_jax.inference.refine import add_refine_arguments
+    from posebert_jax.inference.refine_files import add_refine_arguments
     add_refine_arguments(p)
 
 

@@ -262,7 +262,9 @@ def test_noise_fallback_keeps_clean_input_and_smooths_noisy_output():
                                RefineOptions(reject_outliers=False))
     assert info["noise_estimate_rad"] > RefineOptions().smooth_above
     # the stand-in model returns its input, so the output is SG of the input
-    np.testing.assert_allclose(out, baselines.savgol_baseline(noisy), atol=1e-5)
+    o = RefineOptions()
+    np.testing.assert_allclose(out, baselines.savgol_baseline(noisy, window=o.high_sg_window,
+                                                              order=o.high_sg_order), atol=1e-5)
 
 
 def test_exported_weights_refine_like_the_run(run_dir, tmp_path):
@@ -313,7 +315,7 @@ def test_keypoint_models_refine_joints3d(tmp_path, representation):
     P[20:25] = np.nan
     inp = tmp_path / "kp.npz"
     np.savez(inp, joints3d=P)
-    from posebert_jax.inference.refine import refine_file
+    from posebert_jax.inference.refine_files import refine_file
     info = refine_file(None, inp, tmp_path / "out.npz", model=model)
     assert info["observed"] == 55
     with np.load(tmp_path / "out.npz") as z:

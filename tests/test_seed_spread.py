@@ -126,7 +126,7 @@ def test_refine_robustness_tunes_sg_on_validation_and_spreads_over_models(tmp_pa
     assert f"| {sg} |" in line
     vals = [m["gauss 0.05"]["model/all"] for m in res["per_model"]]
     assert f"({min(vals):.1f}-{max(vals):.1f})" in line       # the model column spreads over seeds
-    with pytest.raises(ValueError, match="not on the test split"):
+    with pytest.raises(ValueError, match="not the test split"):
         rr.main(["--model", runs[0], "--only", "gauss 0.05", "--tune-split", "test"])
 
 
