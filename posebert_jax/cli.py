@@ -423,6 +423,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _import_flax_without_ipython() -> None:
+    """flax.nnx asks IPython at import whether it runs in a notebook (for coloured reprs), which
+    imports IPython where it is installed (0.4-0.6 s here); a `posebert-jax` process that has
+    not imported IPython is not inside one, so flax gets "no" without that import. Nothing
+    changes for later imports of IPython, nor where flax or IPython is already loaded."""
+    if "flax" in sys.modules or "IPython" in sys.modules:
+        return
+    sys.modules["IPython"] = None  # `from IPython import ...` raises ImportError: "no notebook"
+    try:
+        import flax.nnx  # noqa: F401
+    finally:
+        if "IPython" in sys.modules and sys.modules["IPython"] is None:
+            del sys.modules["IPython"]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -443,6 +458,8 @@ def main(argv: list[str] | None = None) -> int:
         keep_freed_heap()
     if args.command in ("train", "evaluate", "refine", "demo", "sweep", "export", "data", "info",
                         "bench"):
+        if args.command in ("train", "evaluate", "refine", "demo", "export", "info", "bench"):
+            _import_flax_without_ipython()  # the commands that build a model
         from posebert_jax.training.compile_cache import enable_compile_cache
         enable_compile_cache()  # exported to the environment: sweep workers share it
     from posebert_jax.models.body_model import BodyModelFormatError

@@ -67,3 +67,19 @@ def test_an_unknown_option_of_a_deferred_command_is_still_an_error(capsys):
                                        "--bogus"])
     assert e.value.code == 2
     assert "--bogus" in capsys.readouterr().err
+
+
+def test_flax_is_imported_without_ipython_and_ipython_still_imports():
+    """A fresh interpreter: the CLI's flax import leaves IPython unloaded (no 0.4-0.6 s import
+    for a notebook check) and a later `import IPython` works as ever (where it is installed)."""
+    import subprocess
+    import sys
+    code = ("import sys\n"
+            "from posebert_jax.cli import _import_flax_without_ipython\n"
+            "_import_flax_without_ipython()\n"
+            "assert 'flax.nnx' in sys.modules, 'flax not imported'\n"
+            "assert 'IPython' not in sys.modules, 'IPython imported or left blocked'\n"
+            "try:\n    import IPython\nexcept ImportError as e:\n"
+            "    assert 'None in sys.modules' not in str(e), e\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
