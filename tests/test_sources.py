@@ -170,6 +170,23 @@ def test_lafan_split_invariants(n1, n2, gap):
     assert ("test2.bvh", "val") not in by and ("test.bvh", "test") not in by
 
 
+def test_lafan_split_with_a_validation_part_of_test2():
+    """test2_val_fraction=0.1 on the real sizes, by hand: test2.bvh train [0, floor(0.6 n2)) =
+    [0, 2367), val [2431, 2761) (ending where train ended before), the test frames unchanged;
+    test.bvh as before. So 394 training frames (330 + the gap) become validation / gap."""
+    plain = {(p["clip"], p["split"]): (p["start"], p["end"]) for p in lafan_split_plan(7184, 3945)}
+    plan = lafan_split_plan(7184, 3945, test2_val_fraction=0.1)
+    got = {(p["clip"], p["split"]): (p["start"], p["end"]) for p in plan}
+    assert got[("test2.bvh", "train")] == (0, 2367)
+    assert got[("test2.bvh", "val")] == (2431, 2761)
+    for key in (("test2.bvh", "test"), ("test.bvh", "train"), ("test.bvh", "val"),
+                ("test2.bvh", "cross_clip")):
+        assert got[key] == plain[key]
+    parts = [range(*got[("test2.bvh", s)]) for s in ("train", "val", "test")]
+    assert all(not set(a) & set(b) for a in parts for b in parts if a is not b)
+    assert parts[1].start - parts[0].stop == 64 and parts[2].start - parts[1].stop == 64
+
+
 def test_temporal_split_three_way_and_errors():
     assert temporal_split(100, val_fraction=0.1, test_fraction=0.2, gap=5) == [
         ("train", 0, 70), ("val", 75, 80), ("test", 85, 100)]

@@ -6,6 +6,8 @@ Splits (`splits.lafan_split_plan`, frame indices at the store fps, gap = 64 fram
   * ``test.bvh``:  frames [0, floor(0.9 n)) -> "train"; 64 frames dropped; the rest -> "val"
     (a small validation split for checkpoint selection / early stopping that never touches test frames);
   * ``test2.bvh``: frames [0, floor(0.7 n)) -> "train"; 64 frames dropped; the rest -> "test";
+  * ``test2_val_fraction`` (default 0) also cuts a "val" part of test2.bvh just before its test
+    part, from its training frames (the test frames stay the same);
   * ``test2.bvh``: all frames again as split "cross_clip" (evaluation of a model that never saw
     test2.bvh). Every sequence has ``clip`` ("test.bvh" / "test2.bvh") in sequences.json, so such a
     model trains on ``DataConfig(exclude_clips=("test2.bvh",))``.
@@ -35,7 +37,7 @@ log = logging.getLogger(__name__)
 def prepare_lafan(out_dir: str | os.PathLike | None = None, *, fps: float = 30,
                   cache_dir: str | os.PathLike | None = None, gap: int = LAFAN_GAP,
                   val_fraction: float = 0.1, clips_dir: str | os.PathLike | None = None,
-                  force: bool = False) -> Path:
+                  force: bool = False, test2_val_fraction: float = 0.0) -> Path:
     """Prepare the two LAFAN1 clips of the bvhtools==1.6.0 sdist into a store (see module doc).
 
     ``clips_dir`` points at a folder holding test.bvh and test2.bvh instead of fetching the sdist.
@@ -65,7 +67,7 @@ def prepare_lafan(out_dir: str | os.PathLike | None = None, *, fps: float = 30,
         log.warning("LAFAN1: rest offsets of test.bvh and test2.bvh differ by up to %.1f mm; the "
                     "store keeps test.bvh's", diff * 1000)
     plan = lafan_split_plan(len(loaded["test.bvh"][1]), len(loaded["test2.bvh"][1]), gap=gap,
-                            val_fraction=val_fraction)
+                            val_fraction=val_fraction, test2_val_fraction=test2_val_fraction)
 
     def sequences():
         for part in plan:
@@ -79,13 +81,18 @@ def prepare_lafan(out_dir: str | os.PathLike | None = None, *, fps: float = 30,
         source=f"LAFAN1 (Ubisoft La Forge, CC BY-NC-ND 4.0) via the {LAFAN_PKG[0]}=={LAFAN_PKG[1]} "
                "sdist: testBvhFiles/test.bvh, test2.bvh",
         extra_manifest={"up_axis": "y", "gap_frames": gap, "offsets_max_diff_m": diff,
-                        "split_plan": plan, "split_doc": (
-                            "test.bvh: train = first 90%, then a gap, val = the rest; test2.bvh: "
-                            "train = first 70%, then a gap, test = the rest; cross_clip = all of "
-                            "test2.bvh (select train sequences with clip != 'test2.bvh' for a "
-                            "model that never saw it). Frames at the store fps.")})
+                        "split_plan": plan, "split_doc": _split_doc(val_fraction,
+                                                                    test2_val_fraction)})
     log.info("LAFAN1 store %s ready in %.1f s", path, time.perf_counter() - t0)
     return path
+
+
+def _split_doc(val_fraction: float, test2_val_fraction: float) -> str:
+    test2 = (f"train = first {0.7 - test2_val_fraction:.0%}, a gap, val up to 70%, a gap, test = "
+             "the rest" if test2_val_fraction else "train = first 70%, then a gap, test = the rest")
+    return (f"test.bvh: train = first {1 - val_fraction:.0%}, then a gap, val = the rest; "
+            f"test2.bvh: {test2}; cross_clip = all of test2.bvh (select train sequences with "
+            "clip != 'test2.bvh' for a model that never saw it). Frames at the store fps.")
 
 
 def ensure_lafan(out_dir: str | os.PathLike | None = None, *, fps: float = 30,

@@ -38,16 +38,20 @@ def temporal_split(n: int, *, val_fraction: float = 0.0, test_fraction: float = 
 
 
 def lafan_split_plan(n_test: int, n_test2: int, *, gap: int = LAFAN_GAP, val_fraction: float = 0.1,
-                     test_fraction: float = 0.3) -> list[dict]:
+                     test_fraction: float = 0.3, test2_val_fraction: float = 0.0) -> list[dict]:
     """The LAFAN1 split as pure data: [{clip, split, start, end}] (frames at the store fps).
 
     test.bvh: train | gap | val (last ``val_fraction``); test2.bvh: train (first 70%) | gap | test;
     plus the whole of test2.bvh as "cross_clip". See the module docstring.
+    ``test2_val_fraction`` > 0 also takes a validation part from test2.bvh, just before its test
+    part (train | gap | val | gap | test, the test frames unchanged): a validation split holding
+    both clips' motion, paid for with that many of test2.bvh's training frames (+ a gap).
     """
     plan = [dict(clip="test.bvh", split=s, start=a, end=b)
             for s, a, b in temporal_split(n_test, val_fraction=val_fraction, gap=gap)]
     plan += [dict(clip="test2.bvh", split=s, start=a, end=b)
-             for s, a, b in temporal_split(n_test2, test_fraction=test_fraction, gap=gap)]
+             for s, a, b in temporal_split(n_test2, val_fraction=test2_val_fraction,
+                                           test_fraction=test_fraction, gap=gap)]
     plan.append(dict(clip="test2.bvh", split="cross_clip", start=0, end=n_test2))
     return plan
 
