@@ -26,11 +26,11 @@ The pipeline (`refine_rotmats`), each step measured in benchmarks/refine_robustn
 4. inside long gaps the output is blended towards the slerp interpolation with the distance
    from the nearest observed frame (model near the edges, interpolation deep inside);
 5. noise fallback (`RefineOptions.noise_fallback`), by the clip's estimated noise level s
-   (`estimate_noise_level`; thresholds and filters chosen on the LAFAN1 validation split,
-   `benchmarks/tune_refine.py`): s < 0.006 rad (clean) keeps observed frames as given; from
-   0.012 rad observed frames get 0.7 SG(input) + 0.3 model (a model trained on 0 / 0.05 rad
+   (`estimate_noise_level`; thresholds and filters chosen on LAFAN1 validation frames of both
+   clips, `benchmarks/tune_refine.py`): s < 0.008 rad (clean) keeps observed frames as given;
+   from 0.016 rad observed frames get 0.7 SG(input) + 0.3 model (a model trained on 0 / 0.05 rad
    noise is not better than SG there: its visible-frame gate takes such input for clean); from
-   0.03 rad on, SG of the model's output (the model removes most noise and outliers, SG the
+   0.08 rad on, SG of the model's output (the model removes most noise and outliers, SG the
    frame-to-frame jitter left); linear ramps
    between. Missing frames always come from the model.
 """
@@ -85,18 +85,19 @@ class RefineOptions:
     blend_start: float | None = None  # distance (frames) to the nearest observed frame where the
     blend_end: float | None = None    # blend to slerp starts / is complete (None: T/4, T/2)
     noise_fallback: bool = True       # combine with Savitzky-Golay by the estimated noise level:
-    keep_below: float = 0.006         #   below: observed frames kept as they are (clean input)
-    blend_below: float = 0.012        #   up to: ramp to SG(input) on observed frames
-    smooth_above: float = 0.03        #   from:  SG(model output) everywhere (ramped in between)
+    keep_below: float = 0.008         #   below: observed frames kept as they are (clean input)
+    blend_below: float = 0.016        #   up to: ramp to SG(input) on observed frames
+    smooth_above: float = 0.08        #   from:  SG(model output) everywhere (ramped in between)
     low_noise_sg_weight: float = 0.7  #   SG(input)'s share there (the rest: the model)
-    low_sg_window: int = 15           # SG (window, order) of the input at low noise ...
-    low_sg_order: int = 3
-    high_sg_window: int = 17          # ... and of the model output at high noise
-    high_sg_order: int = 3
-    # The fallback's values above: chosen on the LAFAN1 validation split over the 3 seed models
-    # of the README's refine table (benchmarks/tune_refine.py, 20 trials, every error model of
-    # benchmarks/refine_robustness.py; geometric mean of 1 mm + MPJPE 0.940x the previous
-    # values'), never on the test split.
+    low_sg_window: int = 13           # SG (window, order) of the input at low noise ...
+    low_sg_order: int = 2
+    high_sg_window: int = 7           # ... and of the model output at high noise
+    high_sg_order: int = 2
+    # The fallback's values above: chosen on validation only (benchmarks/tune_refine.py, 16 distinct
+    # trials of 20, every error model of benchmarks/refine_robustness.py, the 3 seed models of
+    # the README's refine table), on the LAFAN1 store prepared with --test2-val-fraction 0.1
+    # (validation from both clips: 985 frames); geometric mean of 1 mm + MPJPE 0.920x the values
+    # a search on test.bvh's 655 validation frames alone had chosen.
     batch_size: int = 256
 
     # The knobs that act after the model has run (`finish_refine`): a search over them
