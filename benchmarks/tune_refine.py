@@ -3,8 +3,8 @@
     python benchmarks/tune_refine.py --model runs/refine_wideval/seed0 runs/refine_wideval/seed1 \
         runs/refine_wideval/seed2 --json runs/refine_wideval/tune_val.json
 
-(the README's models: trained on a store prepared with `posebert-jax prepare lafan
---test2-val-fraction 0.1`, whose validation split holds both clips).
+(the README's models: trained on the default LAFAN1 store, `posebert-jax prepare lafan`, whose
+validation split holds both clips: `--test2-val-fraction 0.1`, the default).
 
 Every error model of benchmarks/refine_robustness.py, the same draws, on --split (validation;
 the test split is refused: it is for the final report). The search and its objective are

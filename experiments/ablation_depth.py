@@ -4,8 +4,8 @@
     posebert-jax sweep experiments/ablation_depth.py --print-commands
 
 Measures: the `lafan` preset (D=128, its recipe otherwise unchanged; L=4 is its default) at
-each depth, same number of steps, best checkpoint by validation loss, scored on the held-out
-test split (denoise 0.05 rad, fill 30% dropped frames; MPJPE mm).
+each depth, same number of steps, best checkpoint by validation loss, scored on SPLIT
+(validation; denoise 0.05 rad, fill 30% dropped frames; MPJPE mm).
 
 Paper (Table "Ablation on the PoseBERT hyperparameters", PA-MPJPE mm on 3DPW / MPI-INF-3DHP /
 MuPoTS-3D, D=512, AMASS): L=1 54.5 / 67.0 / 81.2, L=2 53.9 / 65.5 / 81.0, L=4 53.2 / 63.8 /

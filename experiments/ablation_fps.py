@@ -3,7 +3,7 @@
     posebert-jax sweep experiments/ablation_fps.py [--jobs N] [--steps 1200]
 
 Measures: the `lafan` preset (T=16) trained on every k-th frame of the 30 fps store
-(data.frame_step = k = 1, 2, 4, 8: the same 16 tokens span 0.5 s to 4 s). On the test split the
+(data.frame_step = k = 1, 2, 4, 8: the same 16 tokens span 0.5 s to 4 s). On SPLIT (validation) the
 model is run on the k interleaved phases of each window of 16k frames, so denoise / fill MPJPE
 (mm) are at 30 fps for every point and the tasks are identical across points.
 

@@ -6,7 +6,7 @@
 
 Measures: each point is the `lafan` preset's model trained with exactly p% of every window's
 frames masked (in blocks, as the paper's "2 frames out of 16" for 12.5%), no other
-perturbation (no noise, no random poses), then scored on the held-out test split on denoising
+perturbation (no noise, no random poses), then scored on SPLIT (validation) on denoising
 (0.05 rad noise on every frame) and filling (30% of the frames dropped). The last row adds the
 paper's Gaussian noise (0.05 rad axis-angle, every window) to 12.5% masking.
 

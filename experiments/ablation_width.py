@@ -3,8 +3,8 @@
     posebert-jax sweep experiments/ablation_width.py [--jobs N] [--steps 1200]
 
 Measures: the `lafan` preset with D channels, 4 heads of D/4, feed-forward (and regressor)
-hidden size 2D (the preset's proportions; it is the D=128 point), scored on the test split
-(denoise / fill MPJPE mm). D=1024 is ~40x the preset's compute per step: slow on a CPU.
+hidden size 2D (the preset's proportions; it is the D=128 point), scored on SPLIT
+(validation; denoise / fill MPJPE mm). D=1024 is ~40x the preset's compute per step: slow on a CPU.
 
 Paper (Table "Ablation on the PoseBERT hyperparameters", PA-MPJPE mm on 3DPW / MPI-INF-3DHP /
 MuPoTS-3D, L=4, AMASS): D=128 55.6 / 69.4 / 82.0, D=256 53.7 / 64.0 / 80.4, D=512 53.2 / 63.8 /

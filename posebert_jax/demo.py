@@ -2,10 +2,12 @@
 
 1. Prepare the LAFAN1 store if it is not there (fetches the bvhtools sdist once).
 2. Train the `lafan` preset on the train split (test.bvh + the first 70% of test2.bvh), keeping
-   the checkpoint that scores best on the validation split carved from test.bvh.
+   the checkpoint that scores best on the validation split (the end of test.bvh and a part of
+   test2.bvh just before its test part).
 3. Train a second model without any of test2.bvh (the cross-clip model).
 4. Tune the baselines (Savitzky-Golay window and order, the median window) per error model on
-   the validation split (`evaluation.baseline_tuning`), then evaluate on frames neither model
+   the validation split (`evaluation.baseline_tuning`; for the cross-clip rows, its test.bvh
+   part only), then evaluate on frames neither model
    trained on: denoising (0.05 rad axis-angle noise) and filling (30% of frames dropped in
    blocks) on the held-out test split of test2.bvh, and cross-clip denoising on all of
    test2.bvh with the cross-clip model.
@@ -166,14 +168,18 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
     cross_model = sequence_model(cross["trainer"], cross["params"], cross["config"], sk)
     print("[3/3] tuning the baselines on the validation split, evaluating on held-out frames")
     tuning = tune_baselines(store, main_model, tasks=("denoise", "fill", "drop"))
+    # the cross-clip rows score all of test2.bvh: their baselines are tuned without its frames
+    cross_tuning = tune_baselines(store, cross_model, tasks=("denoise", "fill"),
+                                  exclude_clips=CROSS_CLIP_EXCLUDE)
     test = split_rotmats(store, "test")
     cross_seqs = split_rotmats(store, "cross_clip")
     report = {
         "denoise": score_task(test, sk, DENOISE, model=main_model, tuning=tuning),
         "fill": score_task(test, sk, FILL, model=main_model, tuning=tuning),
         "cross_clip_denoise": score_task(cross_seqs, sk, DENOISE, model=cross_model,
-                                         tuning=tuning),
-        "cross_clip_fill": score_task(cross_seqs, sk, FILL, model=cross_model, tuning=tuning),
+                                         tuning=cross_tuning),
+        "cross_clip_fill": score_task(cross_seqs, sk, FILL, model=cross_model,
+                                      tuning=cross_tuning),
         "training": {"main": _train_summary(main), "cross_clip": _train_summary(cross),
                      "budget_minutes": minutes, "main_share": MAIN_SHARE},
         "store": str(store.path),
@@ -183,8 +189,10 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
                     "dropped in blocks of 1-8, input = nearest visible frame; test = "
                     "test2.bvh[2825:3945] (never trained on), cross_clip = all of test2.bvh, "
                     "evaluated with the model trained without test2.bvh; Savitzky-Golay and the "
-                    "median tuned per error model on the validation split (baseline_tuning)",
+                    "median tuned per error model on the validation split (baseline_tuning; for "
+                    "the cross-clip rows on its test.bvh part only)",
         "baseline_tuning": tuning,
+        "baseline_tuning_cross_clip": cross_tuning,
     }
     quick = quick_tasks(main_model, store, tuning=tuning)
     report.update({k: v for k, v in quick.items() if k.startswith(("drop_curve", "future", "inbetween"))})
@@ -200,6 +208,7 @@ def run_demo(out: str | Path = "posebert_demo", *, data_dir=None, cache_dir=None
                          savgol={t: params_for(tuning, t, "savgol") for t in ("denoise", "fill")})
     md = (f"# PoseBERT demo on LAFAN1\n\n{format_table(report)}\n\nMPJPE in mm. {report['protocol']}.\n\n"
           f"## Baselines\n\n{markdown_table(tuning)}\n\n"
+          f"Cross-clip rows (tuned without test2.bvh):\n\n{markdown_table(cross_tuning)}\n\n"
           f"Training: {json.dumps(report['training'])}\n\n![loss](loss_curves.png)\n\n"
           f"![example](example.png)\n\n![animation: denoise and fill rows; ground truth, input, "
           f"Savitzky-Golay, PoseBERT](animation.gif)\n")

@@ -202,3 +202,36 @@ def test_the_trial_budget_is_what_the_recipe_studies_tried():
         spec.loader.exec_module(mod)
         n += len(mod.get_sweep())
     assert n == bt.TRIAL_BUDGET
+
+
+def test_excluded_clips_are_left_out_of_the_tuning(tmp_path):
+    """The demo's cross-clip rows score all of test2.bvh, so their baselines are tuned without
+    test2.bvh's part of validation: tuning with exclude_clips equals tuning on a store that
+    never had that clip's validation sequence."""
+    from motion_fixtures import smooth_motion
+
+    from posebert_jax.data.store import MotionStore, write_store
+    rng = np.random.default_rng(3)
+    parts = [("train", "a.bvh", 200), ("val", "a.bvh", 120), ("val", "b.bvh", 90),
+             ("test", "b.bvh", 80), ("cross_clip", "b.bvh", 300)]
+    seqs = []
+    for k, (split, clip, n) in enumerate(parts):
+        rot, root = smooth_motion(rng, n, TINY_SKELETON.num_joints)
+        seqs.append(dict(name=f"{clip}[{k}]", split=split, clip=clip, rotmats=rot,
+                         root_translation=root))
+
+    def store_of(keep, path):
+        write_store(path, name="two", skeleton=TINY_SKELETON, fps=30.0, sequences=keep,
+                    source="generated", extra_manifest={"up_axis": "y"})
+        return MotionStore.open(path)
+    both = store_of(seqs, tmp_path / "both")
+    only_a = store_of([s for s in seqs if not (s["split"] == "val" and s["clip"] == "b.bvh")],
+                      tmp_path / "only_a")
+    got = tasks.tune_baselines(both, tasks=("denoise", "fill"), exclude_clips=("b.bvh",))
+    ref = tasks.tune_baselines(only_a, tasks=("denoise", "fill"))
+    assert got["frames"] == ref["frames"] == 120 and got["exclude_clips"] == ["b.bvh"]
+    assert got["error_models"] == ref["error_models"]
+    full = tasks.tune_baselines(both, tasks=("denoise", "fill"))
+    assert full["frames"] == 210
+    with pytest.raises(Exception, match="no sequences left"):
+        tasks.tune_baselines(both, exclude_clips=("a.bvh", "b.bvh"))

@@ -33,5 +33,15 @@ def test_demo_tunes_the_baselines_on_validation_and_reports_them(tmp_path, monke
     row = next(line for line in md.splitlines() if line.startswith("| denoise |") and "(" in line)
     assert f"({sg['window']}, {sg['order']})" in row and "## Baselines" in md
     assert {"drop0", "drop90", "fill", "example"} <= set(t["error_models"])
+    # the cross-clip rows have their own tuning, without the clip they score (all of test2.bvh)
+    c = rep["baseline_tuning_cross_clip"]
+    assert c["tuned"] and c["split"] == "val" and c["exclude_clips"] == ["test2.bvh"]
+    csg = c["error_models"]["denoise"]["savgol"]["params"]
+    ref = evaluate_sequences(split_rotmats(store, "cross_clip"), TINY_SKELETON, DENOISE,
+                             methods=("savgol",), savgol_window=csg["window"],
+                             savgol_order=csg["order"])
+    assert rep["cross_clip_denoise"]["savgol"]["mpjpe"] == pytest.approx(ref["savgol"]["mpjpe"],
+                                                                        rel=1e-9)
+    assert "Cross-clip rows (tuned without test2.bvh)" in md
     im = Image.open(tmp_path / "out" / "animation.gif")
     assert im.n_frames > 1

@@ -16,11 +16,11 @@ from posebert_jax import cli
 from posebert_jax.data.sources import fetch
 from posebert_jax.data.sources.amass import parse_splits, prepare_amass, smpl_skeleton
 from posebert_jax.data.sources.amass_fixture import write_amass_fixture
-from posebert_jax.data.sources.lafan import prepare_lafan
+from posebert_jax.data.sources.lafan import ensure_lafan, prepare_lafan
 from posebert_jax.data.sources.mocap_files import prepare_bvh
 from posebert_jax.data.sources.resample import resample
 from posebert_jax.data.sources.splits import lafan_split_plan, temporal_split
-from posebert_jax.data.store import MotionStore
+from posebert_jax.data.store import MotionStore, StoreError
 
 # ----------------------------------------------------------------------------------- helpers
 
@@ -147,7 +147,7 @@ def test_resample_bad_fps(src, dst):
 
 
 def test_lafan_split_plan_real_sizes():
-    plan = lafan_split_plan(7184, 3945)
+    plan = lafan_split_plan(7184, 3945, test2_val_fraction=0.0)
     got = [(p["clip"], p["split"], p["start"], p["end"]) for p in plan]
     # hand-computed: floor(0.9 * 7184) = 6465, floor(0.7 * 3945) = 2761, gaps of 64
     assert got == [("test.bvh", "train", 0, 6465), ("test.bvh", "val", 6529, 7184),
@@ -157,7 +157,7 @@ def test_lafan_split_plan_real_sizes():
 
 @pytest.mark.parametrize("n1,n2,gap", [(300, 200, 10), (1000, 999, 64), (7184, 3945, 64)])
 def test_lafan_split_invariants(n1, n2, gap):
-    plan = lafan_split_plan(n1, n2, gap=gap)
+    plan = lafan_split_plan(n1, n2, gap=gap, test2_val_fraction=0.0)
     by = {(p["clip"], p["split"]): range(p["start"], p["end"]) for p in plan}
     for clip, n in (("test.bvh", n1), ("test2.bvh", n2)):
         held = "val" if clip == "test.bvh" else "test"
@@ -174,8 +174,9 @@ def test_lafan_split_with_a_validation_part_of_test2():
     """test2_val_fraction=0.1 on the real sizes, by hand: test2.bvh train [0, floor(0.6 n2)) =
     [0, 2367), val [2431, 2761) (ending where train ended before), the test frames unchanged;
     test.bvh as before. So 394 training frames (330 + the gap) become validation / gap."""
-    plain = {(p["clip"], p["split"]): (p["start"], p["end"]) for p in lafan_split_plan(7184, 3945)}
-    plan = lafan_split_plan(7184, 3945, test2_val_fraction=0.1)
+    plain = {(p["clip"], p["split"]): (p["start"], p["end"])
+             for p in lafan_split_plan(7184, 3945, test2_val_fraction=0.0)}
+    plan = lafan_split_plan(7184, 3945)  # the default: a validation part of test2.bvh
     got = {(p["clip"], p["split"]): (p["start"], p["end"]) for p in plan}
     assert got[("test2.bvh", "train")] == (0, 2367)
     assert got[("test2.bvh", "val")] == (2431, 2761)
@@ -257,7 +258,9 @@ def test_prepare_lafan_on_synthetic_pair(tmp_path):
     e2, _ = _write_clip(clips / "test2.bvh", 200, 5)
     st = MotionStore.open(prepare_lafan(tmp_path / "lafan", clips_dir=clips, gap=10))
     sizes = {k: v["num_frames"] for k, v in st.manifest["splits"].items()}
-    assert sizes == {"train": 270 + 140, "val": 300 - 280, "test": 200 - 150, "cross_clip": 200}
+    # by hand, gap 10: test.bvh train [0, 270), val [280, 300); test2.bvh train [0, 120),
+    # val [130, 140) (the default test2_val_fraction 0.1), test [150, 200)
+    assert sizes == {"train": 270 + 120, "val": 20 + 10, "test": 50, "cross_clip": 200}
     i_cross = st.split_sequences("cross_clip")
     assert [st.sequences[i].clip for i in i_cross] == ["test2.bvh"]
     np.testing.assert_allclose(st.sequence_rotmats(i_cross[0]), _ref_rotmats(e2), atol=2e-5)
@@ -266,6 +269,29 @@ def test_prepare_lafan_on_synthetic_pair(tmp_path):
     own = st.split_sequences("train", exclude_clips=["test2.bvh"])
     assert [st.sequences[i].name for i in own] == ["test.bvh[0:270]"]
     assert st.manifest["up_axis"] == "y"
+
+
+def test_ensure_lafan_refuses_a_store_of_the_older_validation_layout(tmp_path):
+    """A store prepared before the test2.bvh validation part became the default (or with another
+    fraction) is refused with the rebuild command, never used as if it were the default nor
+    replaced; the same store is accepted when that layout is asked for."""
+    clips = tmp_path / "testBvhFiles"
+    clips.mkdir()
+    _write_clip(clips / "test.bvh", 300, 4)
+    _write_clip(clips / "test2.bvh", 200, 5)
+    old = prepare_lafan(tmp_path / "old", clips_dir=clips, gap=10, test2_val_fraction=0.0)
+    before = {f.name: f.read_bytes() for f in old.iterdir() if f.is_file()}
+    with pytest.raises(StoreError, match=r"0 frames of test2.bvh.*not the 10 .*"
+                                         r"--test2-val-fraction 0.1 --force") as e:
+        ensure_lafan(old)
+    assert str(old) in str(e.value)
+    assert {f.name: f.read_bytes() for f in old.iterdir() if f.is_file()} == before
+    assert {"val", "test"} <= set(ensure_lafan(old, test2_val_fraction=0.0).splits)
+    new = ensure_lafan(prepare_lafan(tmp_path / "new", clips_dir=clips, gap=10))
+    val = new.split_sequences("val")
+    assert sorted(new.sequences[i].name for i in val) == ["test.bvh[280:300]", "test2.bvh[130:140]"]
+    with pytest.raises(StoreError, match="10 frames of test2.bvh"):
+        ensure_lafan(new.path, test2_val_fraction=0.0)
 
 
 # ----------------------------------------------------------------------------------- AMASS
@@ -409,7 +435,8 @@ def test_real_lafan_splits(tmp_path):
         pytest.skip("LAFAN1 clips not in the cache (run `posebert-jax prepare lafan` first)")
     st = MotionStore.open(prepare_lafan(tmp_path / "lafan", clips_dir=clips))
     sizes = {k: v["num_frames"] for k, v in st.manifest["splits"].items()}
-    assert sizes == {"train": 6465 + 2761, "val": 7184 - 6529, "test": 3945 - 2825,
+    # the default layout: test2.bvh train [0, 2367), val [2431, 2761), test [2825, 3945)
+    assert sizes == {"train": 6465 + 2367, "val": 7184 - 6529 + 2761 - 2431, "test": 3945 - 2825,
                      "cross_clip": 3945}
     assert st.num_joints == 22 and st.skeleton.units == "m"
     # metres: a standing human's joints span well under 2.5 m vertically

@@ -225,21 +225,27 @@ def check_tuning_split(split: str, where) -> None:
 
 
 def tune_on_store(store, error_models: dict, *, split: str = "val", place: Callable | None = None,
-                  **kw) -> dict:
+                  exclude_clips: Sequence[str] = (), **kw) -> dict:
     """`tune_error_models` on a store's `split` (never the test split: that one is for the
     final report). place: (rotmats, root) -> (rotmats, root), the model's frame (its
-    `SequenceModel.place`), applied before the draws as the evaluation does."""
+    `SequenceModel.place`), applied before the draws as the evaluation does. exclude_clips:
+    source clips left out (the cross-clip rows score all of test2.bvh, so their baselines are
+    tuned without test2.bvh's validation part)."""
     check_tuning_split(split, store.path)
-    ids = store.split_sequences(split)
+    ids = store.split_sequences(split, exclude_clips=exclude_clips)
     if not ids:
-        raise ValueError(f"{store.path}: split {split!r} has no sequences to tune the baselines on")
+        raise ValueError(f"{store.path}: split {split!r} has no sequences to tune the baselines on"
+                         + (f" without clips {list(exclude_clips)}" if exclude_clips else ""))
     seqs = []
     for i in ids:
         rot = np.asarray(store.sequence_rotmats(i), np.float32)
         if place is not None:
             rot = place(rot, np.asarray(store.sequence_root_translation(i), np.float32))[0]
         seqs.append(rot)
-    return tune_error_models(seqs, store.skeleton, error_models, split=split, **kw)
+    out = tune_error_models(seqs, store.skeleton, error_models, split=split, **kw)
+    if exclude_clips:
+        out["exclude_clips"] = list(exclude_clips)
+    return out
 
 
 def untuned(reason: str) -> dict:

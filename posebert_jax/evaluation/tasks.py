@@ -85,11 +85,12 @@ def error_models(tasks=TASKS, rates=DROP_RATES) -> dict[str, TaskSpec]:
 
 def tune_baselines(store, model: SequenceModel | None = None, *, tasks=TASKS, rates=DROP_RATES,
                    split: str | None = TUNE_SPLIT,
-                   budget: int = baseline_tuning.TRIAL_BUDGET) -> dict:
+                   budget: int = baseline_tuning.TRIAL_BUDGET, exclude_clips=()) -> dict:
     """Savitzky-Golay and the median tuned per error model (`error_models`) on the store's
     `split` (validation; `baseline_tuning.tune_on_store` refuses the test split), the sequences
-    placed in the model's frame first as the evaluation places them. A store without that split
-    gets the fixed defaults, and the result says why."""
+    placed in the model's frame first as the evaluation places them, without the sequences of
+    `exclude_clips`. A store without that split gets the fixed defaults, and the result says
+    why."""
     if split is None or split not in store.splits or not store.split_sequences(split):
         return baseline_tuning.untuned(f"{store.path} has no {split!r} split to tune on")
 
@@ -97,7 +98,7 @@ def tune_baselines(store, model: SequenceModel | None = None, *, tasks=TASKS, ra
         return lambda i, clean: make_task_input(clean, dataclasses.replace(task, seed=task.seed + i))
     return baseline_tuning.tune_on_store(
         store, {name: perturb(t) for name, t in error_models(tasks, rates).items()}, split=split,
-        place=None if model is None else model.place, budget=budget)
+        place=None if model is None else model.place, budget=budget, exclude_clips=exclude_clips)
 
 
 def score_task(sequences, skeleton: Skeleton, task: TaskSpec, *, model: SequenceModel | None,

@@ -95,8 +95,8 @@ class RefineOptions:
     high_sg_order: int = 2
     # The fallback's values above: chosen on validation only (benchmarks/tune_refine.py, 16 distinct
     # trials of 20, every error model of benchmarks/refine_robustness.py, the 3 seed models of
-    # the README's refine table), on the LAFAN1 store prepared with --test2-val-fraction 0.1
-    # (validation from both clips: 985 frames); geometric mean of 1 mm + MPJPE 0.920x the values
+    # the README's refine table), on the default LAFAN1 store (--test2-val-fraction 0.1:
+    # validation from both clips, 985 frames); geometric mean of 1 mm + MPJPE 0.920x the values
     # a search on test.bvh's 655 validation frames alone had chosen.
     batch_size: int = 256
 

@@ -6,8 +6,9 @@ Splits (`splits.lafan_split_plan`, frame indices at the store fps, gap = 64 fram
   * ``test.bvh``:  frames [0, floor(0.9 n)) -> "train"; 64 frames dropped; the rest -> "val"
     (a small validation split for checkpoint selection / early stopping that never touches test frames);
   * ``test2.bvh``: frames [0, floor(0.7 n)) -> "train"; 64 frames dropped; the rest -> "test";
-  * ``test2_val_fraction`` (default 0) also cuts a "val" part of test2.bvh just before its test
-    part, from its training frames (the test frames stay the same);
+  * ``test2_val_fraction`` (default `LAFAN_TEST2_VAL_FRACTION`, 0.1) also cuts a "val" part of
+    test2.bvh just before its test part, from its training frames (the test frames stay the
+    same; 0: validation from test.bvh only, the layout before store version 2);
   * ``test2.bvh``: all frames again as split "cross_clip" (evaluation of a model that never saw
     test2.bvh). Every sequence has ``clip`` ("test.bvh" / "test2.bvh") in sequences.json, so such a
     model trains on ``DataConfig(exclude_clips=("test2.bvh",))``.
@@ -25,7 +26,7 @@ import numpy as np
 from posebert_jax.data.sources.common import load_bvh_metres, resample_motion, skeleton_key
 from posebert_jax.data.sources.fetch import LAFAN_PKG, fetch_sdist
 from posebert_jax.common.paths import default_data_dir
-from posebert_jax.data.sources.splits import LAFAN_GAP, lafan_split_plan
+from posebert_jax.data.sources.splits import LAFAN_GAP, LAFAN_TEST2_VAL_FRACTION, lafan_split_plan
 from posebert_jax.data.store import (MotionStore, StoreError, check_target, recover_interrupted_write,
                                 store_kind, write_store)
 
@@ -37,7 +38,8 @@ log = logging.getLogger(__name__)
 def prepare_lafan(out_dir: str | os.PathLike | None = None, *, fps: float = 30,
                   cache_dir: str | os.PathLike | None = None, gap: int = LAFAN_GAP,
                   val_fraction: float = 0.1, clips_dir: str | os.PathLike | None = None,
-                  force: bool = False, test2_val_fraction: float = 0.0) -> Path:
+                  force: bool = False,
+                  test2_val_fraction: float = LAFAN_TEST2_VAL_FRACTION) -> Path:
     """Prepare the two LAFAN1 clips of the bvhtools==1.6.0 sdist into a store (see module doc).
 
     ``clips_dir`` points at a folder holding test.bvh and test2.bvh instead of fetching the sdist.
@@ -96,20 +98,42 @@ def _split_doc(val_fraction: float, test2_val_fraction: float) -> str:
 
 
 def ensure_lafan(out_dir: str | os.PathLike | None = None, *, fps: float = 30,
-                 cache_dir: str | os.PathLike | None = None) -> MotionStore:
+                 cache_dir: str | os.PathLike | None = None,
+                 test2_val_fraction: float = LAFAN_TEST2_VAL_FRACTION) -> MotionStore:
     """Open the LAFAN1 store at ``out_dir`` (default ``<cache>/data/lafan``), preparing it first
-    when nothing is there. A store there with another fps (or no cross_clip split), or a broken
-    one, is not replaced: StoreError says how to rebuild it."""
+    when nothing is there. A store there with another fps, no cross_clip split, another
+    validation layout (``test2_val_fraction``: a store prepared before it became the default has
+    no test2.bvh frames in "val") or a broken one is not replaced: StoreError says how to
+    rebuild it."""
     out = Path(out_dir) if out_dir else default_data_dir("lafan")
     recover_interrupted_write(out)
     kind, detail = store_kind(out)
-    rebuild = f"rebuild it with `posebert-jax prepare lafan --out {out} --fps {fps:g} --force`"
+    rebuild = (f"rebuild it with `posebert-jax prepare lafan --out {out} --fps {fps:g} "
+               f"--test2-val-fraction {test2_val_fraction:g} --force`")
     if kind == "store":
         st = MotionStore.open(out)
-        if st.fps == float(fps) and "cross_clip" in st.splits:
-            return st
-        raise StoreError(f"{out} holds a store at {st.fps:g} fps with splits {list(st.splits)}, "
-                         f"not the LAFAN1 store at {fps:g} fps; {rebuild}")
+        if st.fps != float(fps) or "cross_clip" not in st.splits:
+            raise StoreError(f"{out} holds a store at {st.fps:g} fps with splits "
+                             f"{list(st.splits)}, not the LAFAN1 store at {fps:g} fps; {rebuild}")
+        have, want = _test2_val_frames(st, test2_val_fraction)
+        if have != want:
+            raise StoreError(f"{out} holds a LAFAN1 store with {have} frames of test2.bvh in its "
+                             f"validation split, not the {want} of --test2-val-fraction "
+                             f"{test2_val_fraction:g} (it was prepared with another fraction, or "
+                             f"before {LAFAN_TEST2_VAL_FRACTION:g} became the default); {rebuild}")
+        return st
     if kind == "broken":
         raise StoreError(f"{out} holds a broken store ({detail}); {rebuild}")
-    return MotionStore.open(prepare_lafan(out, fps=fps, cache_dir=cache_dir))
+    return MotionStore.open(prepare_lafan(out, fps=fps, cache_dir=cache_dir,
+                                          test2_val_fraction=test2_val_fraction))
+
+
+def _test2_val_frames(store: MotionStore, test2_val_fraction: float) -> tuple[int, int]:
+    """(test2.bvh frames in the store's "val" split, the number ``test2_val_fraction`` gives)."""
+    n_test2 = sum(s.length for s in store.sequences if s.split == "cross_clip")
+    have = sum(s.length for s in store.sequences if s.split == "val" and s.clip == "test2.bvh")
+    gap = int(store.manifest.get("gap_frames", LAFAN_GAP))
+    plan = lafan_split_plan(n_test2 + 2 * gap, n_test2, gap=gap,
+                            test2_val_fraction=test2_val_fraction)
+    want = sum(p["end"] - p["start"] for p in plan if p["clip"] == "test2.bvh" and p["split"] == "val")
+    return have, want

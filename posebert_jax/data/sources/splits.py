@@ -3,9 +3,14 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["LAFAN_GAP", "temporal_split", "lafan_split_plan", "carve"]
+__all__ = ["LAFAN_GAP", "LAFAN_TEST2_VAL_FRACTION", "temporal_split", "lafan_split_plan", "carve"]
 
 LAFAN_GAP = 64
+# The share of test2.bvh cut into validation (just before its test part). test.bvh's last 10%
+# alone (655 frames) was too small and too slow to tune on: baselines and refine's thresholds
+# chosen there lost on test (README, "Refining your own files"); the cost is 394 of the
+# 9,226 training frames.
+LAFAN_TEST2_VAL_FRACTION = 0.1
 
 
 def temporal_split(n: int, *, val_fraction: float = 0.0, test_fraction: float = 0.0,
@@ -38,14 +43,16 @@ def temporal_split(n: int, *, val_fraction: float = 0.0, test_fraction: float = 
 
 
 def lafan_split_plan(n_test: int, n_test2: int, *, gap: int = LAFAN_GAP, val_fraction: float = 0.1,
-                     test_fraction: float = 0.3, test2_val_fraction: float = 0.0) -> list[dict]:
+                     test_fraction: float = 0.3,
+                     test2_val_fraction: float = LAFAN_TEST2_VAL_FRACTION) -> list[dict]:
     """The LAFAN1 split as pure data: [{clip, split, start, end}] (frames at the store fps).
 
     test.bvh: train | gap | val (last ``val_fraction``); test2.bvh: train (first 70%) | gap | test;
     plus the whole of test2.bvh as "cross_clip". See the module docstring.
-    ``test2_val_fraction`` > 0 also takes a validation part from test2.bvh, just before its test
-    part (train | gap | val | gap | test, the test frames unchanged): a validation split holding
-    both clips' motion, paid for with that many of test2.bvh's training frames (+ a gap).
+    ``test2_val_fraction`` > 0 (the default, `LAFAN_TEST2_VAL_FRACTION`) also takes a validation
+    part from test2.bvh, just before its test part (train | gap | val | gap | test, the test
+    frames unchanged): a validation split holding both clips' motion, paid for with that many of
+    test2.bvh's training frames (+ a gap); 0 gives the older plan, validation from test.bvh only.
     """
     plan = [dict(clip="test.bvh", split=s, start=a, end=b)
             for s, a, b in temporal_split(n_test, val_fraction=val_fraction, gap=gap)]
