@@ -6,8 +6,8 @@ Measures: the `lafan` preset (learned PE, one regressor shared by the 4 layers, 
 layer) with one change per row: no positional encoding at all (model.pos_encoding='none'), fixed
 sine encoding, one regressor per layer, 2 or 4 regressor iterations per layer, and the common
 practice the paper compares against: the transformer first, then an iterative regressor on its
-last output only (model.regressor_at_end, 3 iterations as in HMR). Test split denoise / fill
-MPJPE (mm).
+last output only (model.regressor_at_end, 3 iterations as in HMR). Denoise / fill MPJPE (mm)
+on SPLIT (validation).
 
 Paper (PA-MPJPE mm on 3DPW / MPI-INF-3DHP / MuPoTS-3D): PoseBERT 53.2 / 63.8 / 79.9; w/o pos.
 encoding 54.8 / 64.0 / 80.8; w/o shared regressor 54.0 / 65.0 / 81.0; 2 iterations 53.3 / 64.0

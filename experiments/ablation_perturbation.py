@@ -6,7 +6,7 @@ Measures: the paper's setting of that table -- 12.5% masking (exactly 2 of 16 fr
 0.05 rad Gaussian noise on every window -- on the `lafan` preset's model, then either a fraction
 of the frames replaced by the pose of another sequence of the batch (mask.random_pose) or a
 fraction of the (frame, joint) rotations perturbed by 0.5 rad axis-angle noise
-(mask.joint_perturb). Test split denoise / fill MPJPE (mm). The first row has neither.
+(mask.joint_perturb). Denoise / fill MPJPE (mm) on SPLIT (validation). The first row has neither.
 
 Paper (Table "Additional ablation on the PoseBERT hyperparameters", PA-MPJPE mm on 3DPW /
 MPI-INF-3DHP / MuPoTS-3D; default 0%): random poses 5% 53.2 / 63.5 / 80.0, 10% 53.2 / 63.7 /
