@@ -232,10 +232,7 @@ def tune_on_store(store, error_models: dict, *, split: str = "val", place: Calla
     source clips left out (the cross-clip rows score all of test2.bvh, so their baselines are
     tuned without test2.bvh's validation part)."""
     check_tuning_split(split, store.path)
-    ids = store.split_sequences(split, exclude_clips=exclude_clips)
-    if not ids:
-        raise ValueError(f"{store.path}: split {split!r} has no sequences to tune the baselines on"
-                         + (f" without clips {list(exclude_clips)}" if exclude_clips else ""))
+    ids = store.split_sequences(split, exclude_clips=exclude_clips)  # StoreError when none
     seqs = []
     for i in ids:
         rot = np.asarray(store.sequence_rotmats(i), np.float32)

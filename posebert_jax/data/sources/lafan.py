@@ -26,7 +26,8 @@ import numpy as np
 from posebert_jax.data.sources.common import load_bvh_metres, resample_motion, skeleton_key
 from posebert_jax.data.sources.fetch import LAFAN_PKG, fetch_sdist
 from posebert_jax.common.paths import default_data_dir
-from posebert_jax.data.sources.splits import LAFAN_GAP, LAFAN_TEST2_VAL_FRACTION, lafan_split_plan
+from posebert_jax.data.sources.splits import (LAFAN_GAP, LAFAN_TEST2_VAL_FRACTION, lafan_split_plan,
+                                             lafan_test2_parts)
 from posebert_jax.data.store import (MotionStore, StoreError, check_target, recover_interrupted_write,
                                 store_kind, write_store)
 
@@ -132,8 +133,6 @@ def _test2_val_frames(store: MotionStore, test2_val_fraction: float) -> tuple[in
     """(test2.bvh frames in the store's "val" split, the number ``test2_val_fraction`` gives)."""
     n_test2 = sum(s.length for s in store.sequences if s.split == "cross_clip")
     have = sum(s.length for s in store.sequences if s.split == "val" and s.clip == "test2.bvh")
-    gap = int(store.manifest.get("gap_frames", LAFAN_GAP))
-    plan = lafan_split_plan(n_test2 + 2 * gap, n_test2, gap=gap,
-                            test2_val_fraction=test2_val_fraction)
-    want = sum(p["end"] - p["start"] for p in plan if p["clip"] == "test2.bvh" and p["split"] == "val")
-    return have, want
+    parts = lafan_test2_parts(n_test2, gap=int(store.manifest.get("gap_frames", LAFAN_GAP)),
+                              test2_val_fraction=test2_val_fraction)
+    return have, sum(b - a for split, a, b in parts if split == "val")

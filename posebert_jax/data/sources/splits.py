@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["LAFAN_GAP", "LAFAN_TEST2_VAL_FRACTION", "temporal_split", "lafan_split_plan", "carve"]
+__all__ = ["LAFAN_GAP", "LAFAN_TEST2_VAL_FRACTION", "temporal_split", "lafan_test2_parts",
+           "lafan_split_plan", "carve"]
 
 LAFAN_GAP = 64
 # The share of test2.bvh cut into validation (just before its test part). test.bvh's last 10%
@@ -42,6 +43,13 @@ def temporal_split(n: int, *, val_fraction: float = 0.0, test_fraction: float = 
     return parts
 
 
+def lafan_test2_parts(n_test2: int, *, gap: int = LAFAN_GAP, test_fraction: float = 0.3,
+                      test2_val_fraction: float = LAFAN_TEST2_VAL_FRACTION) -> list[tuple[str, int, int]]:
+    """test2.bvh's part of `lafan_split_plan`: [(split, start, end)]."""
+    return temporal_split(n_test2, val_fraction=test2_val_fraction, test_fraction=test_fraction,
+                          gap=gap)
+
+
 def lafan_split_plan(n_test: int, n_test2: int, *, gap: int = LAFAN_GAP, val_fraction: float = 0.1,
                      test_fraction: float = 0.3,
                      test2_val_fraction: float = LAFAN_TEST2_VAL_FRACTION) -> list[dict]:
@@ -57,8 +65,8 @@ def lafan_split_plan(n_test: int, n_test2: int, *, gap: int = LAFAN_GAP, val_fra
     plan = [dict(clip="test.bvh", split=s, start=a, end=b)
             for s, a, b in temporal_split(n_test, val_fraction=val_fraction, gap=gap)]
     plan += [dict(clip="test2.bvh", split=s, start=a, end=b)
-             for s, a, b in temporal_split(n_test2, val_fraction=test2_val_fraction,
-                                           test_fraction=test_fraction, gap=gap)]
+             for s, a, b in lafan_test2_parts(n_test2, gap=gap, test_fraction=test_fraction,
+                                              test2_val_fraction=test2_val_fraction)]
     plan.append(dict(clip="test2.bvh", split="cross_clip", start=0, end=n_test2))
     return plan
 
