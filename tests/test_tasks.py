@@ -165,6 +165,61 @@ def test_future_posebert_only_where_the_window_fits(motion):
     assert res["rows"][0]["posebert"] > res["rows"][0]["no_velocity"]
 
 
+def _moves_then_stops(n, observed=15, seed=0):
+    """Constant angular velocity up to frame `observed` - 1, then held still."""
+    rot, root = constant_velocity_motion(n, seed=seed)
+    rot[observed:] = rot[observed - 1]
+    root[observed:] = root[observed - 1]
+    return rot.astype(np.float32), root
+
+
+@pytest.mark.parametrize("motion_kind, best", [("constant", 1.0), ("stops", 0.05)])
+def test_damping_tuned_per_horizon_follows_the_motion(motion_kind, best):
+    """Motion that keeps its velocity wants no damping (1.0); motion that stops right after the
+    observed frames wants the most (the smallest candidate), at every horizon; the picked
+    damping's tuning score is the future row's value when scored on the same clips."""
+    from posebert_jax.evaluation import baseline_tuning as bt
+    make = (lambda n, seed: (constant_velocity_motion(n, seed=seed)[0].astype(np.float32),
+                             constant_velocity_motion(n, seed=seed)[1])) \
+        if motion_kind == "constant" else (lambda n, seed: _moves_then_stops(n, seed=seed))
+    seqs, roots = zip(*[make(60, k) for k in range(2)])
+    tuned = tasks.tune_damping(list(seqs), TINY_SKELETON, roots=list(roots), observed=15,
+                               horizons=(5, 30), noise_std=0.0, stride=60)
+    assert set(tuned) == {"future_clean h=5", "future_clean h=30"}
+    for entry in tuned.values():
+        e = entry["damped_velocity"]
+        assert e["params"] == {"damping": best}
+        assert e["trials"] == min(bt.TRIAL_BUDGET, len(bt.DAMPINGS)) == len(e["scored"])
+        assert e["scored"][0][0] == tasks.DAMPING          # searched from the old fixed value
+        assert e["mpjpe"] == pytest.approx(min(s for _, s in e["scored"]), abs=1e-3)
+    tuning = {"error_models": tuned}
+    res = tasks.future(list(seqs), TINY_SKELETON, None, roots=list(roots), observed=15,
+                       horizons=(5, 30), noise_std=0.0, stride=60, tuning=tuning)
+    assert res["damping"] == {5: best, 30: best}
+    for row in res["rows"]:
+        e = tuned[f"future_clean h={row['horizon']}"]["damped_velocity"]
+        assert row["damped_velocity"] == pytest.approx(e["mpjpe"], rel=1e-6, abs=1e-6)
+    if motion_kind == "constant":                       # damping 1.0 is constant velocity
+        assert all(r["damped_velocity"] == r["velocity"] for r in res["rows"])
+    untuned = tasks.future(list(seqs), TINY_SKELETON, None, roots=list(roots), observed=15,
+                           horizons=(5, 30), noise_std=0.0, stride=60)
+    assert untuned["damping"] == {5: tasks.DAMPING, 30: tasks.DAMPING}
+
+
+def test_tune_baselines_tunes_damping_only_with_the_future_task(tmp_path):
+    from posebert_jax.data.store import MotionStore
+    store = MotionStore.open(write_tiny_store(tmp_path / "s", lengths=(120, 90, 80)))
+    with_future = tasks.tune_baselines(store, tasks=("denoise", "future"), rates=(0.0,),
+                                       horizons=(5, 10, 200))
+    damped = {k for k, v in with_future["error_models"].items() if "damped_velocity" in v}
+    # 200 frames ahead does not fit the validation clip: not tuned (the default is used)
+    assert damped == {"future h=5", "future h=10", "future_clean h=5", "future_clean h=10"}
+    assert not any("damped_velocity" in v for v in
+                   tasks.tune_baselines(store, tasks=("denoise",))["error_models"].values())
+    with pytest.raises(ValueError, match="test split"):
+        tasks.tune_baselines(store, tasks=("future",), split="test")
+
+
 # ------------------------------------------------------------------------ in-betweening
 
 

@@ -32,15 +32,19 @@ from posebert_jax.maths.np_rotations import forward_kinematics
 
 __all__ = ["TRIAL_BUDGET", "SG_WINDOWS", "SG_ORDERS", "MEDIAN_WINDOWS", "DEFAULTS", "METHODS",
            "Draws", "make_draws", "lattice_search", "score", "tune", "tune_error_models",
-           "tune_on_store", "check_tuning_split", "untuned", "params_for", "markdown_table"]
+           "tune_on_store", "tune_knob", "check_tuning_split", "untuned", "params_for",
+           "markdown_table", "DAMPINGS"]
 
 TRIAL_BUDGET = 20
 SG_WINDOWS = tuple(range(3, 62, 2))     # 0.1 - 2 s at 30 fps
 SG_ORDERS = (0, 1, 2, 3, 4, 5)
 MEDIAN_WINDOWS = tuple(range(3, 62, 2))
+# The damped-velocity baseline's per-frame decay (`baselines.velocity_baseline`; 1.0 is constant
+# velocity): 20 candidates, so its budget scores every one.
+DAMPINGS = tuple(round(0.05 * i, 2) for i in range(1, 21))
 # The values every report used before tuning; the search starts there.
 DEFAULTS = {"savgol": {"window": 9, "order": 2}, "slerp_savgol": {"window": 9, "order": 2},
-            "median": {"window": 5}}
+            "median": {"window": 5}, "damped_velocity": {"damping": 0.8}}
 
 
 def _sg(noisy, mask, p):
@@ -202,6 +206,19 @@ def tune(draws: Draws, skeleton, method: str, *, budget: int = TRIAL_BUDGET) -> 
             "scored": [[*map(int, v), round(s, 3)] for v, s in res["trials"]]}
 
 
+def tune_knob(name: str, values: Sequence, objective: Callable, *, default,
+              budget: int = TRIAL_BUDGET) -> dict:
+    """One knob of one baseline (an ordered axis of `values`, the error unimodal along it)
+    tuned by `objective(value) -> MPJPE mm` from `default`: the entry `tune` returns, for a
+    baseline whose score is not `score`'s every-frame MPJPE (e.g. the damped velocity scored on
+    the h-th predicted frame)."""
+    res = lattice_search((values,), objective, budget=budget, start=(default,))
+    return {"params": {name: res["best"][0]}, "mpjpe": res["score"],
+            "default": {"params": {name: default}, "mpjpe": res["trials"][0][1]},
+            "trials": len(res["trials"]), "budget": int(budget), "candidates": len(values),
+            "scored": [[v[0], round(s, 3)] for v, s in res["trials"]]}
+
+
 def tune_error_models(sequences, skeleton, error_models: dict, *, split: str,
                       methods=("savgol", "median"), budget: int = TRIAL_BUDGET) -> dict:
     """Every method tuned on every error model (name -> `perturb` as `make_draws` takes it) of
@@ -265,7 +282,7 @@ def markdown_table(tuning: dict) -> str:
                 "everywhere.")
     methods = list(dict.fromkeys(m for e in tuning["error_models"].values() for m in e))
     names = {"savgol": "Savitzky-Golay (window, order)", "slerp_savgol": "slerp + SG (window, order)",
-             "median": "median (window)"}
+             "median": "median (window)", "damped_velocity": "damped velocity (damping)"}
     head = "| error model | " + " | ".join(f"{names.get(m, m)} | {m} {tuning['split']} MPJPE "
                                           "(untuned)" for m in methods) + " |"
     lines = [f"Baselines tuned per error model on the {tuning['split']!r} split "

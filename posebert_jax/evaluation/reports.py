@@ -219,8 +219,9 @@ def markdown(res: dict, title: str = "PoseBERT evaluation") -> str:
             out += [f"## Future prediction from {info.get('observed', '?')} {what}", "",
                     future_table(res[key], extra), "",
                     f"MPJPE (mm) of the h-th predicted frame over {info.get('windows', '?')} "
-                    f"windows. Not measurable with this model's window: "
-                    f"{info.get('not_measurable') or 'none'}.", ""]
+                    f"windows; damped velocity's damping per horizon: "
+                    f"{info.get('damping') or 'not recorded'}. Not measurable with this model's "
+                    f"window: {info.get('not_measurable') or 'none'}.", ""]
     if res.get("future") or res.get("future_clean"):
         out += ["![future](future.png)", ""]
     if res.get("inbetween"):

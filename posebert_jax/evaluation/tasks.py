@@ -42,7 +42,7 @@ from posebert_jax.evaluation.evaluate import (DENOISE, FILL, METHODS, SequenceMo
 from posebert_jax.evaluation.inbetween import INBETWEEN_LENGTHS, inbetween
 from posebert_jax.maths.skeleton import Skeleton
 
-__all__ = ["TASKS", "drop_curve", "future", "mpvpe", "run_tasks", "merge_compared",
+__all__ = ["TASKS", "drop_curve", "future", "tune_damping", "mpvpe", "run_tasks", "merge_compared",
            "per_frame_example", "clip_windows", "quick_tasks", "add_evaluate_arguments",
            "evaluate_command", "error_models", "tune_baselines", "score_task"]
 
@@ -84,21 +84,32 @@ def error_models(tasks=TASKS, rates=DROP_RATES) -> dict[str, TaskSpec]:
 
 
 def tune_baselines(store, model: SequenceModel | None = None, *, tasks=TASKS, rates=DROP_RATES,
-                   split: str | None = TUNE_SPLIT,
+                   split: str | None = TUNE_SPLIT, observed: int = 15, horizons=FUTURE_HORIZONS,
                    budget: int = baseline_tuning.TRIAL_BUDGET, exclude_clips=()) -> dict:
     """Savitzky-Golay and the median tuned per error model (`error_models`) on the store's
     `split` (validation; `baseline_tuning.tune_on_store` refuses the test split), the sequences
     placed in the model's frame first as the evaluation places them, without the sequences of
-    `exclude_clips`. A store without that split gets the fixed defaults, and the result says
-    why."""
+    `exclude_clips`; with "future" in `tasks`, the damped velocity's damping per future row too
+    (`tune_damping`, the horizons that fit the split's longest sequence). A store without that
+    split gets the fixed defaults, and the result says why."""
     if split is None or split not in store.splits or not store.split_sequences(split):
         return baseline_tuning.untuned(f"{store.path} has no {split!r} split to tune on")
 
     def perturb(task):
         return lambda i, clean: make_task_input(clean, dataclasses.replace(task, seed=task.seed + i))
-    return baseline_tuning.tune_on_store(
+    out = baseline_tuning.tune_on_store(
         store, {name: perturb(t) for name, t in error_models(tasks, rates).items()}, split=split,
         place=None if model is None else model.place, budget=budget, exclude_clips=exclude_clips)
+    if "future" in tasks:
+        ids = store.split_sequences(split, exclude_clips=exclude_clips)
+        seqs = [np.asarray(store.sequence_rotmats(i), np.float32) for i in ids]
+        roots = [np.asarray(store.sequence_root_translation(i), np.float32) for i in ids]
+        hs = tuple(h for h in horizons if observed + h <= max(map(len, seqs)))
+        for noise in ((NOISE_STD, 0.0) if hs else ()):
+            out["error_models"].update(tune_damping(seqs, store.skeleton, model, roots=roots,
+                                                    observed=observed, horizons=hs,
+                                                    noise_std=noise, budget=budget))
+    return out
 
 
 def score_task(sequences, skeleton: Skeleton, task: TaskSpec, *, model: SequenceModel | None,
@@ -155,23 +166,16 @@ def clip_windows(sequences, roots, length: int, stride: int):
     return np.stack(rots).astype(np.float32), np.stack(trs).astype(np.float32)
 
 
-# Per-frame decay of the damped-velocity baseline's continued step: below 1 so that a long
-# horizon does not run away with the last frame's velocity.
-DAMPING = 0.8
+# The damped-velocity baseline's per-frame decay where it is not tuned (below 1 so that a long
+# horizon does not run away with the last frame's velocity); `tune_baselines` tunes it per
+# horizon on validation.
+DAMPING = baseline_tuning.DEFAULTS["damped_velocity"]["damping"]
 
 
-def future(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=None,
-           observed: int = 15, horizons=FUTURE_HORIZONS, noise_std: float = NOISE_STD,
-           stride: int = 10, seed: int = 0) -> dict:
-    """Future prediction from `observed` frames, per horizon h: the MPJPE (mm) of frame
-    observed + h (the h-th predicted one) over every window of observed + max(h) frames.
-
-    Baselines: no velocity (the last pose held), constant velocity, and damped velocity (the
-    last step continued with weights DAMPING^k: a stronger short-horizon baseline than either).
-    Returns {"rows": [{"horizon", "posebert", "no_velocity", "velocity", "damped_velocity"}], "windows",
-    "observed", "noise_std", "not_measurable": [h, ...]} (posebert None where observed + h >
-    the model's window)."""
-    horizons = tuple(int(h) for h in horizons)
+def _future_windows(sequences, skeleton, model, roots, observed, horizons, noise_std, stride,
+                    seed):
+    """The future task's windows of observed + max(horizons) frames, placed in the model's frame:
+    (observations, mask (W, L), roots, ground-truth positions (W, L, J, 3))."""
     L = observed + max(horizons)
     rot, root = clip_windows(sequences, roots, L, stride)
     if rot is None:
@@ -179,16 +183,60 @@ def future(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=
                          f"{max(horizons)} ahead)")
     if model is not None:
         rot, root = model.place(rot, root)
-    W = len(rot)
     obs = rotation_noise(np.random.default_rng(seed), rot, noise_std) if noise_std > 0 else rot
-    obs = np.asarray(obs, np.float32)
-    mask = np.zeros((W, L), np.float32)
+    mask = np.zeros((len(rot), L), np.float32)
     mask[:, :observed] = 1.0
     J = rot.shape[-3]
-    gt_pos = positions_from_rotmats(rot.reshape(-1, J, 3, 3), skeleton).reshape(W, L, J, 3)
+    gt_pos = positions_from_rotmats(rot.reshape(-1, J, 3, 3), skeleton).reshape(len(rot), L, J, 3)
+    return np.asarray(obs, np.float32), mask, root, gt_pos
+
+
+def _future_name(noise_std: float, horizon: int) -> str:
+    """The future rows' error-model names in a tuning: "future h=5", "future_clean h=30"."""
+    return f"{'future' if noise_std > 0 else 'future_clean'} h={horizon}"
+
+
+def tune_damping(sequences, skeleton, model=None, *, roots=None, observed: int = 15,
+                 horizons=FUTURE_HORIZONS, noise_std: float = NOISE_STD, stride: int = 10,
+                 seed: int = 0, budget: int = baseline_tuning.TRIAL_BUDGET) -> dict:
+    """The damped velocity's damping tuned per horizon on tuning `sequences` (validation), each
+    scored as its future row is (MPJPE of the h-th predicted frame): {error model name: entry}."""
+    obs, mask, _, gt_pos = _future_windows(sequences, skeleton, model, roots, observed,
+                                           horizons, noise_std, stride, seed)
+    preds: dict = {}
+
+    def objective(h):
+        def f(d):
+            if d not in preds:
+                preds[d] = baselines.velocity_baseline(obs, mask, damping=d)
+            return _mpjpe_mm(preds[d][:, observed + h - 1], gt_pos[:, observed + h - 1], skeleton)
+        return f
+    return {_future_name(noise_std, h): {"damped_velocity": baseline_tuning.tune_knob(
+        "damping", baseline_tuning.DAMPINGS, objective(h), default=DAMPING, budget=budget)}
+        for h in horizons}
+
+
+def future(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=None,
+           observed: int = 15, horizons=FUTURE_HORIZONS, noise_std: float = NOISE_STD,
+           stride: int = 10, seed: int = 0, tuning: dict | None = None) -> dict:
+    """Future prediction from `observed` frames, per horizon h: the MPJPE (mm) of frame
+    observed + h (the h-th predicted one) over every window of observed + max(h) frames.
+
+    Baselines: no velocity (the last pose held), constant velocity, and damped velocity (the
+    last step continued with weights d^k: a stronger short-horizon baseline than either; d per
+    horizon from `tuning`, `tune_damping`'s, DAMPING where not tuned).
+    Returns {"rows": [{"horizon", "posebert", "no_velocity", "velocity", "damped_velocity"}], "windows",
+    "observed", "noise_std", "damping": {h: d}, "not_measurable": [h, ...]} (posebert None where
+    observed + h > the model's window)."""
+    horizons = tuple(int(h) for h in horizons)
+    obs, mask, root, gt_pos = _future_windows(sequences, skeleton, model, roots, observed,
+                                              horizons, noise_std, stride, seed)
+    W = len(obs)
+    damping = {h: params_for(tuning, _future_name(noise_std, h), "damped_velocity")["damping"]
+               for h in horizons}
     preds = {"no_velocity": baselines.no_velocity_baseline(obs, mask),
-             "velocity": baselines.velocity_baseline(obs, mask),
-             "damped_velocity": baselines.velocity_baseline(obs, mask, damping=DAMPING)}
+             "velocity": baselines.velocity_baseline(obs, mask)}
+    damped = {d: baselines.velocity_baseline(obs, mask, damping=d) for d in set(damping.values())}
     fits = [h for h in horizons if model is not None and observed + h <= model.window]
     if fits:
         Lm = observed + max(fits)
@@ -198,10 +246,12 @@ def future(sequences, skeleton: Skeleton, model: SequenceModel | None, *, roots=
         t = observed + h - 1
         row = {"horizon": h}
         for m in ("posebert", "no_velocity", "velocity", "damped_velocity"):
-            ok = m in preds and (m != "posebert" or h in fits)
-            row[m] = _mpjpe_mm(preds[m][:, t], gt_pos[:, t], skeleton) if ok else None
+            pred = damped[damping[h]] if m == "damped_velocity" else preds.get(m)
+            ok = pred is not None and (m != "posebert" or h in fits)
+            row[m] = _mpjpe_mm(pred[:, t], gt_pos[:, t], skeleton) if ok else None
         rows.append(row)
     return {"rows": rows, "windows": W, "observed": observed, "noise_std": noise_std,
+            "damping": damping,
             "not_measurable": [h for h in horizons if h not in fits] if model is not None else []}
 
 
@@ -308,8 +358,9 @@ def run_tasks(model: SequenceModel | None, store, *, tasks=TASKS, split: str = "
         return r
 
     if tuning is None:
-        tuning = timed("baseline tuning", lambda: tune_baselines(store, model, tasks=tasks,
-                                                                 rates=rates, split=tune_split))
+        tuning = timed("baseline tuning", lambda: tune_baselines(
+            store, model, tasks=tasks, rates=rates, split=tune_split, observed=observed,
+            horizons=horizons))
     out["baseline_tuning"] = tuning
     if "denoise" in tasks:
         out["denoise"] = timed("denoise", lambda: score_task(seqs, sk, DENOISE, model=model,
@@ -325,7 +376,7 @@ def run_tasks(model: SequenceModel | None, store, *, tasks=TASKS, split: str = "
         hs = tuple(h for h in horizons if observed + h <= longest)
         for key, noise in (("future", NOISE_STD), ("future_clean", 0.0)):
             f = timed(key, lambda: future(seqs, sk, model, roots=roots, observed=observed,
-                                          horizons=hs, noise_std=noise))
+                                          horizons=hs, noise_std=noise, tuning=tuning))
             out[key] = f["rows"]
             out[f"{key}_info"] = {k: v for k, v in f.items() if k != "rows"}
     if "inbetween" in tasks:
@@ -458,7 +509,8 @@ def evaluate_command(args) -> int:
         others.append((label, path, other))
     # tuned once (validation), the same values for every compared model: same baselines
     print(f"[evaluate] tuning the baselines on the {TUNE_SPLIT!r} split ...")
-    run["tuning"] = tune_baselines(store, model, tasks=tasks)
+    run["tuning"] = tune_baselines(store, model, tasks=tasks, observed=args.observed,
+                                   horizons=run["horizons"])
     res = run_tasks(model, store, progress=True, **run)
     for label, path, other in others:
         print(f"[evaluate] compared model {label!r}: {path}")
