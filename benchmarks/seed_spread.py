@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("study", help="a study file, e.g. experiments/ablation_depth.py")
             s.add_argument("--out", default=None, help="default: runs/sweeps/<study>/seeds")
             s.add_argument("--jobs", type=int, default=1)
+            s.add_argument("--only", nargs="+", default=None, metavar="POINT",
+                           help="point names or labels to run and tabulate (default: all)")
         else:
             s.add_argument("--out", required=True)
         s.add_argument("--seeds", type=int, default=3, help="training seeds (default: %(default)s)")
@@ -227,6 +229,7 @@ def run_task_seeds(a) -> str:
 def run_sweep_seeds(a) -> str:
     from posebert_jax.cli import main as cli
     from posebert_jax.sweeps.aggregate import collect_results
+    from posebert_jax.sweeps.studies import point_name
     from posebert_jax.sweeps.studies import load_study
     study = load_study(a.study)
     if any("train.seed" in p for p in study.points) or "train.seed" in study.fixed:
@@ -235,12 +238,18 @@ def run_sweep_seeds(a) -> str:
     per_seed = []
     for k in range(a.seeds):
         d = out / f"seed{k}"
-        args = ["sweep", a.study, "--out", str(d), "--jobs", str(a.jobs), "--no-progress",
-                "--set", *a.set, f"train.seed={k}"] + (["--steps", str(a.steps)] if a.steps else [])
+        args = ["sweep", a.study, "--out", str(d), "--jobs", str(a.jobs), "--no-progress"] \
+            + (["--only", *a.only] if a.only else []) \
+            + ["--set", *a.set, f"train.seed={k}"] + (["--steps", str(a.steps)] if a.steps else [])
         cli(args)   # finished points are skipped; a failed point shows as missing below
-        per_seed.append(collect_results(study, d))
+        per_seed.append([r for r in collect_results(study, d)
+                         if not a.only or r["label"] in a.only or r.get("name") in a.only])
+    left_out = ([study.label(p) for p in study.points
+                 if study.label(p) not in a.only and point_name(p) not in a.only]
+                if a.only else [])
     header = [f"Study `{study.name}` ({a.study}) over seeds 0-{a.seeds - 1}, every point scored "
-              f"on the {study.split!r} split, MPJPE mm, best checkpoint by validation loss."]
+              f"on the {study.split!r} split, MPJPE mm, best checkpoint by validation loss."
+              + (f" Points not run (--only): {', '.join(left_out)}." if left_out else "")]
     return write_spread(out, f"{study.name} over training seeds", sweep_rows(per_seed), header,
                         first="metric", focus=None)
 

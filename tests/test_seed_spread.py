@@ -173,6 +173,28 @@ def test_sweep_runs_each_seed_with_its_train_seed(tmp_path, monkeypatch):
         seed_spread.main(["sweep", str(study), "--out", str(out / "x")])
 
 
+def test_sweep_only_runs_and_tabulates_the_named_points(tmp_path, monkeypatch):
+    import posebert_jax.cli
+    import posebert_jax.sweeps.aggregate as aggregate
+    study = tmp_path / "tiny_study.py"
+    study.write_text('BASE = "tiny"\nSPLIT = "val"\n'
+                     'def get_sweep():\n    return [{"model.depth": 1}, {"model.depth": 2}, '
+                     '{"model.depth": 3}]\n')
+    calls = []
+    monkeypatch.setattr(posebert_jax.cli, "main", lambda argv: calls.append(argv) or 0)
+    monkeypatch.setattr(aggregate, "collect_results", lambda st, d: [
+        {"label": st.label(p), "status": "done" if p["model.depth"] < 3 else "missing",
+         "denoise_mpjpe": 20.0, "fill_mpjpe": 10.0, "fill_missing_mpjpe": 30.0} for p in st.points])
+    out = tmp_path / "seeds"
+    assert seed_spread.main(["sweep", str(study), "--out", str(out), "--seeds", "1",
+                             "--only", "depth=1", "depth=2"]) == 0
+    argv = calls[0]
+    assert argv[argv.index("--only") + 1:argv.index("--set")] == ["depth=1", "depth=2"]
+    data = json.loads((out / "spread.json").read_text())
+    assert set(data["rows"]["denoise"]["methods"]) == {"depth=1", "depth=2"}
+    assert "Points not run (--only): depth=3." in (out / "spread.md").read_text()
+
+
 def test_demo_seeds_pass_each_seed_and_reuse_finished_ones(tmp_path, monkeypatch):
     import posebert_jax.demo as demo
     calls = []
