@@ -97,6 +97,18 @@ def recipe_line(cfg) -> str:
 # ------------------------------------------------------------------------------------ rows
 
 
+def damping_lines(results: list[dict]) -> list[str]:
+    """The damped velocity's damping per horizon, tuned on validation for each seed."""
+    out = []
+    for key, what in (("future", "noisy"), ("future_clean", "clean")):
+        per_seed = [(r.get(f"{key}_info") or {}).get("damping") for r in results]
+        if any(per_seed):
+            out.append(f"damped velocity's damping per horizon ({what}; tuned on validation), per "
+                       f"seed: " + "; ".join(", ".join(f"h={h}: {d}" for h, d in (ds or {}).items())
+                                              or "not recorded" for ds in per_seed))
+    return out
+
+
 def task_rows(results: list[dict], compare: str = "") -> dict:
     """The README's lafan_long rows (paths into each seed's `run_tasks` result)."""
     from posebert_jax.evaluation.spread import gather
@@ -220,7 +232,7 @@ def run_task_seeds(a) -> str:
             [f"{a.compare}: the same recipe, differing only in {sorted(recipe_difference(cfgs['posebert'], cfgs[a.compare]))}"]
             if a.compare else [])
     header = [f"`{a.config}` over seeds 0-{a.seeds - 1}, scored on the {a.split!r} split "
-              "(MPJPE mm; in-betweening: L2P).", *lines]
+              "(MPJPE mm; in-betweening: L2P).", *lines, *damping_lines(results)]
     return write_spread(out, f"{a.config}: every task over training seeds",
                         task_rows(results, a.compare), header,
                         models=("posebert",) + ((a.compare,) if a.compare else ()))

@@ -216,3 +216,12 @@ def test_demo_seeds_pass_each_seed_and_reuse_finished_ones(tmp_path, monkeypatch
     assert [c[0] for c in calls] == ["seed0", "seed1", "seed2"] and calls[2][2] == {}
     md = (out / "spread.md").read_text()
     assert "steps per seed: [100, 101, 102]" in md and "21.0 (20.0-22.0)" in md
+
+
+def test_damping_lines_give_each_seeds_tuned_damping():
+    lines = seed_spread.damping_lines([
+        {"future_info": {"damping": {"5": 0.9, "10": 0.85}}, "future_clean_info": {"damping": {"5": 1.0}}},
+        {"future_info": {"damping": {"5": 0.95, "10": 0.8}}}])
+    assert lines[0].endswith("per seed: h=5: 0.9, h=10: 0.85; h=5: 0.95, h=10: 0.8")
+    assert "(clean;" in lines[1] and lines[1].endswith("h=5: 1.0; not recorded")
+    assert seed_spread.damping_lines([{}]) == []
