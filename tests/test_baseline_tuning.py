@@ -152,6 +152,11 @@ def test_tuning_reads_only_the_split_it_is_given_never_test(store):
     assert set(res["error_models"]) == {"denoise", "fill", "drop0", "drop50", "example"}
     for name, by in res["error_models"].items():
         assert by["savgol"]["trials"] == by["median"]["trials"] == bt.TRIAL_BUDGET, name
+    spy.reads.clear()
+    fut = tasks.tune_baselines(spy, tasks=("future",), horizons=(5, 10))  # the damping too
+    assert set(spy.reads) == {"val"}
+    assert {"future h=5", "future_clean h=10"} <= set(fut["error_models"])
+    assert fut["error_models"]["future h=5"]["damped_velocity"]["trials"] == bt.TRIAL_BUDGET
     with pytest.raises(ValueError, match="test split"):
         bt.tune_on_store(store, {"denoise": lambda i, c: (c, np.ones(len(c)))}, split="test")
     with pytest.raises(ValueError, match="test split"):
