@@ -28,8 +28,9 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(config, items):
-    """The optimised modules last (stable otherwise): each worker switches the flag rarely."""
-    items.sort(key=lambda item: item.path.name in OPTIMISED)
+    """The optimised modules first (stable otherwise): each worker switches the flag once, and
+    their long compiles start early instead of leaving a worker idle at the end of the run."""
+    items.sort(key=lambda item: item.path.name not in OPTIMISED)
 
 
 @pytest.fixture(autouse=True, scope="module")

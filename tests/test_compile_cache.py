@@ -137,9 +137,9 @@ def test_main_sets_cache_and_heap_before_the_command_runs(command, monkeypatch):
 
 
 def test_suite_runs_the_optimised_modules_on_optimised_programs_only(tmp_path):
-    """tests/conftest.py in a small suite of its own: a plain module compiles a shared jitted
-    function with most optimisations off; an OPTIMISED module then sees the flag on and that
-    function's in-memory executables gone, and a plain module after it the flag off again."""
+    """tests/conftest.py in a small suite of its own: the OPTIMISED module runs first, compiles a
+    shared jitted function with the optimisations on; a plain module then sees the flag off and
+    that function's in-memory executables gone, and the next plain module the flag still off."""
     import shutil
     from pathlib import Path
     suite = tmp_path / "tests"
@@ -149,18 +149,19 @@ def test_suite_runs_the_optimised_modules_on_optimised_programs_only(tmp_path):
     plain = ("import jax, jax.numpy as jnp\nfrom shared import twice\n"
              "def test_plain():\n"
              "    assert jax.config.read('jax_disable_most_optimizations') is True\n"
+             "    assert twice._cache_size() == 0\n"
              "    twice(jnp.ones(3))\n    assert twice._cache_size() == 1\n")
     (suite / "test_a.py").write_text(plain)
-    (suite / "test_z.py").write_text(plain.replace("== 1", ">= 1"))
+    (suite / "test_z.py").write_text(plain.replace("== 0", ">= 0").replace("== 1", ">= 1"))
     (suite / "test_layers.py").write_text(
-        "import jax\nfrom shared import twice\n"
+        "import jax, jax.numpy as jnp\nfrom shared import twice\n"
         "def test_optimised():\n"
         "    assert jax.config.read('jax_disable_most_optimizations') is False\n"
-        "    assert twice._cache_size() == 0\n")
+        "    twice(jnp.ones(3))\n    assert twice._cache_size() == 1\n")
     r = subprocess.run([sys.executable, "-m", "pytest", "-n", "0",
                         "-o", "addopts=", "-v", str(suite)], cwd=tmp_path, env=_env(),
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     order = [line.split("::")[0].rsplit("/", 1)[-1] for line in r.stdout.splitlines()
              if "PASSED" in line]
-    assert order == ["test_a.py", "test_z.py", "test_layers.py"]
+    assert order == ["test_layers.py", "test_a.py", "test_z.py"]
