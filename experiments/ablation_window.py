@@ -3,7 +3,7 @@
     posebert-jax sweep experiments/ablation_window.py [--jobs N] [--steps 1200]
 
 Measures: the `lafan` preset (T=16) trained on windows of T frames and evaluated with windows
-of the same T on whole test sequences (denoise / fill MPJPE mm). The batch stays 32 windows,
+of the same T on whole sequences of SPLIT (validation; denoise / fill MPJPE mm). The batch stays 32 windows,
 so a longer T sees more frames per step (T=64 costs ~4x per step).
 
 Paper (Table "Ablation on the PoseBERT hyperparameters", PA-MPJPE mm on 3DPW / MPI-INF-3DHP /
