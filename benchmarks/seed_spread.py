@@ -241,8 +241,7 @@ def run_task_seeds(a) -> str:
 def run_sweep_seeds(a) -> str:
     from posebert_jax.cli import main as cli
     from posebert_jax.sweeps.aggregate import collect_results
-    from posebert_jax.sweeps.studies import point_name
-    from posebert_jax.sweeps.studies import load_study
+    from posebert_jax.sweeps.studies import load_study, point_name
     study = load_study(a.study)
     if any("train.seed" in p for p in study.points) or "train.seed" in study.fixed:
         raise SystemExit(f"{a.study}: its points set train.seed themselves; run it as it is")

@@ -28,8 +28,8 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(config, items):
-    """The optimised modules first (stable otherwise): each worker switches the flag once, and
-    their long compiles start early instead of leaving a worker idle at the end of the run."""
+    """The optimised modules first (stable otherwise): each worker switches the flag at most
+    twice, and their long compiles start early instead of leaving a worker idle at the end."""
     items.sort(key=lambda item: item.path.name not in OPTIMISED)
 
 

@@ -198,12 +198,16 @@ def tune(draws: Draws, skeleton, method: str, *, budget: int = TRIAL_BUDGET) -> 
     res = lattice_search(axes, lambda *v: score(draws, skeleton, method, dict(zip(names, v))),
                          budget=budget, start=tuple(default[n] for n in names), valid=valid,
                          families=families)
-    start_score = res["trials"][0][1]
     n_valid = sum(bool(valid(*v)) for v in itertools.product(*axes))
-    return {"params": dict(zip(names, (int(v) for v in res["best"]))), "mpjpe": res["score"],
-            "default": {"params": dict(default), "mpjpe": start_score},
-            "trials": len(res["trials"]), "budget": int(budget), "candidates": int(n_valid),
-            "scored": [[*map(int, v), round(s, 3)] for v, s in res["trials"]]}
+    return _entry(names, res, default, budget, n_valid, cast=int)
+
+
+def _entry(names, res: dict, default: dict, budget: int, candidates: int, cast=lambda v: v) -> dict:
+    """A tuned baseline's result from `lattice_search`'s (its first trial is the default)."""
+    return {"params": dict(zip(names, (cast(v) for v in res["best"]))), "mpjpe": res["score"],
+            "default": {"params": dict(default), "mpjpe": res["trials"][0][1]},
+            "trials": len(res["trials"]), "budget": int(budget), "candidates": int(candidates),
+            "scored": [[*map(cast, v), round(s, 3)] for v, s in res["trials"]]}
 
 
 def tune_knob(name: str, values: Sequence, objective: Callable, *, default,
@@ -213,10 +217,7 @@ def tune_knob(name: str, values: Sequence, objective: Callable, *, default,
     baseline whose score is not `score`'s every-frame MPJPE (e.g. the damped velocity scored on
     the h-th predicted frame)."""
     res = lattice_search((values,), objective, budget=budget, start=(default,))
-    return {"params": {name: res["best"][0]}, "mpjpe": res["score"],
-            "default": {"params": {name: default}, "mpjpe": res["trials"][0][1]},
-            "trials": len(res["trials"]), "budget": int(budget), "candidates": len(values),
-            "scored": [[v[0], round(s, 3)] for v, s in res["trials"]]}
+    return _entry((name,), res, {name: default}, budget, len(values))
 
 
 def tune_error_models(sequences, skeleton, error_models: dict, *, split: str,

@@ -377,9 +377,10 @@ def split_rotmats(store, split: str) -> list[np.ndarray]:
     return [np.asarray(store.sequence_rotmats(i), np.float32) for i in store.split_sequences(split)]
 
 
-def split_clips(store, split: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """(rotations (N, J, 3, 3), root translations (N, 3)) of every sequence of a split."""
-    ids = store.split_sequences(split)
+def split_clips(store, split: str, *, exclude_clips=()) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(rotations (N, J, 3, 3), root translations (N, 3)) of every sequence of a split (without
+    the sequences of `exclude_clips`)."""
+    ids = store.split_sequences(split, exclude_clips=exclude_clips)
     return ([np.asarray(store.sequence_rotmats(i), np.float32) for i in ids],
             [np.asarray(store.sequence_root_translation(i), np.float32) for i in ids])
 

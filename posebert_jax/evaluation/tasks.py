@@ -101,9 +101,7 @@ def tune_baselines(store, model: SequenceModel | None = None, *, tasks=TASKS, ra
         store, {name: perturb(t) for name, t in error_models(tasks, rates).items()}, split=split,
         place=None if model is None else model.place, budget=budget, exclude_clips=exclude_clips)
     if "future" in tasks:
-        ids = store.split_sequences(split, exclude_clips=exclude_clips)
-        seqs = [np.asarray(store.sequence_rotmats(i), np.float32) for i in ids]
-        roots = [np.asarray(store.sequence_root_translation(i), np.float32) for i in ids]
+        seqs, roots = split_clips(store, split, exclude_clips=exclude_clips)
         hs = tuple(h for h in horizons if observed + h <= max(map(len, seqs)))
         for noise in ((NOISE_STD, 0.0) if hs else ()):
             out["error_models"].update(tune_damping(seqs, store.skeleton, model, roots=roots,
