@@ -5,6 +5,8 @@ rule (`posebert_jax.evaluation.spread`: a win only when the margin exceeds the l
     python benchmarks/seed_spread.py tasks --out runs/seeds/lafan_long [--seeds 3] [--config lafan_long] \
         [--compare bigru] [--split val]
     python benchmarks/seed_spread.py sweep experiments/ablation_depth.py [--seeds 3] [--jobs 2] [--steps N]
+    python benchmarks/seed_spread.py points experiments/lafan_long_tasks.py --main base \
+        --compare off=model.extrapolate=0.0 [--task future inbetween] [--seeds 3]
     python benchmarks/refine_robustness.py --seeds 3 --train-out runs/seeds/refine   # refine's table
 
 demo:  `posebert-jax demo` once per seed (train.seed = 0..N-1) into OUT/seed<k>/; the table of
@@ -16,6 +18,10 @@ tasks: trains `--config` (and, with --compare, the same recipe with `model.arch=
        tabulates every row of the README's lafan_long table.
 sweep: `posebert-jax sweep STUDY --set train.seed=k --out OUT/seed<k>` per seed (each point on
        the study's SPLIT), then one table of every point's mean and spread.
+points: every task (`--task`) for points of a study already trained by `sweep`: per seed, the
+       `--main` point's model with each `--compare` point beside it on the study's SPLIT (the
+       same windows and draws; baselines tuned once on validation), into
+       OUT/seed<k>/tasks_<labels>.json and OUT/points_<labels>.md / .json.
 Finished seeds are reused (a run resumes; a seed whose result file exists is not redone). Writes
 OUT/spread.md and OUT/spread.json.
 """
@@ -36,15 +42,23 @@ NAMES = {"input": "input", "slerp": "slerp", "savgol": "SG (tuned)", "median": "
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="what", required=True)
-    for name in ("demo", "tasks", "sweep"):
+    for name in ("demo", "tasks", "sweep", "points"):
         s = sub.add_parser(name)
-        if name == "sweep":
+        if name in ("sweep", "points"):
             s.add_argument("study", help="a study file, e.g. experiments/ablation_depth.py")
             s.add_argument("--out", default=None, help="default: runs/sweeps/<study>/seeds")
+        if name == "sweep":
             s.add_argument("--jobs", type=int, default=1)
             s.add_argument("--only", nargs="+", default=None, metavar="POINT",
                            help="point names or labels to run and tabulate (default: all)")
-        else:
+        if name == "points":
+            s.add_argument("--main", required=True, metavar="POINT",
+                           help="the point (name, label, or 'base' for {}) in the PoseBERT column")
+            s.add_argument("--compare", nargs="+", required=True, metavar="LABEL=POINT",
+                           help="points beside it, each as its column LABEL")
+            s.add_argument("--task", nargs="+", default=["future", "inbetween"],
+                           help="tasks to run (default: %(default)s)")
+        if name in ("demo", "tasks"):
             s.add_argument("--out", required=True)
         s.add_argument("--seeds", type=int, default=3, help="training seeds (default: %(default)s)")
         s.add_argument("--steps", type=int, default=None, help="train.steps of every run")
@@ -109,10 +123,11 @@ def damping_lines(results: list[dict]) -> list[str]:
     return out
 
 
-def task_rows(results: list[dict], compare: str = "") -> dict:
-    """The README's lafan_long rows (paths into each seed's `run_tasks` result)."""
+def task_rows(results: list[dict], compare=()) -> dict:
+    """The README's lafan_long rows (paths into each seed's `run_tasks` result); `compare`: the
+    label (or labels) of the models beside PoseBERT."""
     from posebert_jax.evaluation.spread import gather
-    models = ("posebert",) + ((compare,) if compare else ())
+    models = ("posebert",) + ((compare,) if isinstance(compare, str) and compare else tuple(compare or ()))
     paths = {}
     for key in ("denoise", "fill"):
         paths[key] = {m: (key, m, "mpjpe") for m in TASK_METHODS + models[1:]}
@@ -150,9 +165,9 @@ def sweep_rows(per_seed: list[list[dict]]) -> dict:
 
 
 def write_spread(out: Path, title: str, rows: dict, header: list[str], *, first="row",
-                 focus: str | None = "posebert", models=("posebert",)) -> str:
-    """OUT/spread.md (a table per run of rows with the same methods; with `focus`, a column of
-    it against the best baseline: every method but the trained `models`) and OUT/spread.json."""
+                 focus: str | None = "posebert", models=("posebert",), stem: str = "spread") -> str:
+    """OUT/<stem>.md (a table per run of rows with the same methods; with `focus`, a column of
+    it against the best baseline: every method but the trained `models`) and OUT/<stem>.json."""
     from posebert_jax.common.files import atomic_write, write_json
     from posebert_jax.evaluation.spread import spread_table, summarise, verdict
     groups: list[tuple[list, dict]] = []
@@ -169,8 +184,8 @@ def write_spread(out: Path, title: str, rows: dict, header: list[str], *, first=
                     "mean beats the runner-up by more than the larger of their spreads.", "",
                     "\n\n".join(tables), ""])
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write(out / "spread.md", md)
-    write_json(out / "spread.json", {
+    atomic_write(out / f"{stem}.md", md)
+    write_json(out / f"{stem}.json", {
         "title": title, "header": header,
         "rows": {k: {"methods": {m: summarise(v) for m, v in r.items()}, "verdict": verdict(r)}
                  for k, r in rows.items()}})
@@ -265,11 +280,70 @@ def run_sweep_seeds(a) -> str:
                         first="metric", focus=None)
 
 
+def _study_point(study, key: str) -> dict:
+    """A study's point by its work-dir name, its label, or "base" ({})."""
+    from posebert_jax.sweeps.studies import point_name
+    found = [p for p in study.points if key in (point_name(p), study.label(p))]
+    if not found:
+        raise SystemExit(f"{study.name}: no point named {key!r}; its points: "
+                         + "; ".join(f"{point_name(p)} ({study.label(p)})" for p in study.points))
+    return found[0]
+
+
+def run_point_tasks(a) -> str:
+    from posebert_jax.common.files import write_json
+    from posebert_jax.evaluation.evaluate import load_sequence_model
+    from posebert_jax.evaluation.reports import _json_default
+    from posebert_jax.evaluation.tasks import check_label, merge_compared, run_tasks, tune_baselines
+    from posebert_jax.sweeps.studies import load_study, point_name
+    study = load_study(a.study)
+    out = Path(a.out or Path("runs") / "sweeps" / study.name / "seeds")
+    main_point = _study_point(study, a.main)
+    compared = {}
+    for item in a.compare:
+        label, sep, key = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--compare {item!r}: give LABEL=POINT")
+        compared[check_label(label)] = _study_point(study, key)
+    stem = "_".join(compared)
+    results = []
+    for k in range(a.seeds):
+        d = out / f"seed{k}"
+        saved = d / f"tasks_{stem}.json"
+        if not saved.exists():
+            dirs = {"posebert": d / point_name(main_point)} | {lab: d / point_name(p) for lab, p in compared.items()}
+            missing = [str(p) for p in dirs.values() if not (p / "best").exists()]
+            if missing:
+                raise SystemExit(f"not trained (run `seed_spread.py sweep {a.study} --only ...` first): "
+                                 + ", ".join(missing))
+            model, _, opened = load_sequence_model(dirs["posebert"])
+            tuning = tune_baselines(opened, model, tasks=a.task)
+            res = run_tasks(model, opened, tasks=a.task, split=study.split, tuning=tuning, animation=False)
+            for lab in compared:
+                other, _, _ = load_sequence_model(dirs[lab], store=opened.path)
+                merge_compared(res, run_tasks(other, opened, tasks=a.task, split=study.split,
+                                              tuning=tuning, animation=False, log=lambda s: None),
+                               lab, source=str(dirs[lab]))
+            res.pop("_plot", None)
+            write_json(saved, json.loads(json.dumps(res, default=_json_default)))
+        results.append(json.loads(saved.read_text()))
+    rows = {r: v for r, v in task_rows(results, tuple(compared)).items()
+            if any(x is not None for vals in v.values() for x in vals)}
+    header = [f"Study `{study.name}` ({a.study}) over seeds 0-{a.seeds - 1}: tasks {a.task} scored on "
+              f"the {study.split!r} split (MPJPE mm; in-betweening: L2P), baselines tuned on validation.",
+              f"PoseBERT column: the point {study.label(main_point)!r}; "
+              + "; ".join(f"{lab}: {study.label(p)!r}" for lab, p in compared.items()) + ".",
+              *damping_lines(results)]
+    return write_spread(out, f"{study.name}: points over training seeds", rows, header,
+                        models=("posebert", *compared), stem=f"points_{stem}")
+
+
 def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
     if a.seeds < 1:
         raise SystemExit("--seeds must be >= 1")
-    md = {"demo": run_demo_seeds, "tasks": run_task_seeds, "sweep": run_sweep_seeds}[a.what](a)
+    md = {"demo": run_demo_seeds, "tasks": run_task_seeds, "sweep": run_sweep_seeds,
+          "points": run_point_tasks}[a.what](a)
     print(md)
     return 0
 

@@ -225,3 +225,43 @@ def test_damping_lines_give_each_seeds_tuned_damping():
     assert lines[0].endswith("per seed: h=5: 0.9, h=10: 0.85; h=5: 0.95, h=10: 0.8")
     assert "(clean;" in lines[1] and lines[1].endswith("h=5: 1.0; not recorded")
     assert seed_spread.damping_lines([{}]) == []
+
+
+def test_points_scores_trained_points_side_by_side_over_seeds(tmp_path):
+    """Two points of a study trained per seed (as `sweep` lays them out): each seed's main point
+    with the other beside it on the study's split, baselines tuned on validation, one table."""
+    from posebert_jax.cli import main
+    from posebert_jax.sweeps.studies import point_name
+    store = write_tiny_store(tmp_path / "store", lengths=(300, 150, 200, 60))
+    study = tmp_path / "tiny_study.py"
+    study.write_text('BASE = "tiny"\nSPLIT = "val"\n'
+                     'def get_sweep():\n    return [{}, {"model.depth": 1}]\n')
+    out = tmp_path / "seeds"
+    for k in (0, 1):
+        for point in ({}, {"model.depth": 1}):
+            assert main(["train", "--config", "tiny", "--workdir",
+                         str(out / f"seed{k}" / point_name(point)), "--no-progress", "--set",
+                         f"data.store={store!r}", "train.steps=2", "train.eval_every=2",
+                         "data.window=24", f"train.seed={k}",   # 15 observed + h = 5 fit
+                         *[f"{a}={b}" for a, b in point.items()]]) == 0
+    argv = ["points", str(study), "--out", str(out), "--seeds", "2", "--main", "base",
+            "--compare", "shallow=model.depth=1", "--task", "future"]
+    assert seed_spread.main(argv) == 0
+    per_seed = []
+    for k in (0, 1):
+        res = json.loads((out / f"seed{k}" / "tasks_shallow.json").read_text())
+        assert res["split"] == "val" and res["baseline_tuning"]["split"] == "val"
+        assert res["compared"][0]["label"] == "shallow"
+        assert "denoise" not in res and res["future"]
+        per_seed.append(res["future"][0])
+    data = json.loads((out / "points_shallow.json").read_text())
+    h = per_seed[0]["horizon"]
+    row = data["rows"][f"future noisy h={h}"]["methods"]
+    assert row["posebert"]["values"] == pytest.approx([r["posebert"] for r in per_seed])
+    assert row["shallow"]["values"] == pytest.approx([r["shallow"] for r in per_seed])
+    assert "denoise" not in data["rows"]                   # tasks not run leave no empty rows
+    assert "'base'" in (out / "points_shallow.md").read_text()
+    with pytest.raises(SystemExit, match="no point named 'deep'"):
+        seed_spread.main(argv[:-4] + ["--compare", "x=deep"])
+    with pytest.raises(SystemExit, match="not trained"):
+        seed_spread.main(argv[:2] + ["--out", str(tmp_path / "empty")] + argv[4:])
