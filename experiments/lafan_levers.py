@@ -56,6 +56,7 @@ SPLIT = "val"
 # levers are switched off here explicitly (the variants below add them back one by one).
 PAPER_FROM_INPUT = ["model.dim=256", "model.num_heads=4", "model.head_dim=64", "model.mlp_dim=512",
                     "model.init_fill='nearest'", "model.start_filter=0", "model.visible_gate=False",
+                    "model.start_filter_gate=False", "model.noise_conditioning=False",
                     "mask.random_pose=True", "mask.noise_prob=1.0", "mask.mask_upper=0.25",
                     "train.position_weight=0.0"]
 NO_RANDOM_POSES = PAPER_FROM_INPUT + ["mask.random_pose=False"]

@@ -89,6 +89,7 @@ def test_every_study_expands_to_valid_train_commands(path, tmp_path):
     cmds = [sweeps.train_command(study, p, tmp_path / sweeps.point_name(p)) for p in study.points]
     assert len(set(cmds)) == len(cmds)
     base = load_config(study.base)
+    resolved = {}
     for p, cmd in zip(study.points, cmds):
         argv = shlex.split(cmd)
         assert argv[:2] == ["posebert-jax", "train"] and argv[argv.index("--config") + 1] == study.base
@@ -98,6 +99,11 @@ def test_every_study_expands_to_valid_train_commands(path, tmp_path):
             section, key = k.split(".")
             want = list(v) if isinstance(v, tuple) else v
             assert cfg[section][key] == want, (k, cfg[section][key], v)
+        resolved.setdefault(json.dumps(cfg, sort_keys=True, default=str), []).append(study.label(p))
+    # two points that train the same config measure nothing (e.g. a lever the base config
+    # already has on, so "adding" it changes nothing)
+    assert not [same for same in resolved.values() if len(same) > 1], \
+        [same for same in resolved.values() if len(same) > 1]
     labels = [study.label(p) for p in study.points]
     assert len(set(labels)) == len(labels)
     assert set(study.paper) <= set(labels)  # the paper's rows name real points
