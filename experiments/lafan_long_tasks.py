@@ -6,6 +6,11 @@
     # then every task, the variants side by side (same validation windows and draws):
     cd runs/sweeps/lafan_long_tasks && posebert-jax evaluate --workdir model.extrapolate=0.0 \
         --splits val --compare tail=mask.tail_prob=0.3,model.extrapolate=0.0 ext=base ... --no-report
+    # over seeds: train points per seed, then their future / in-betweening rows side by side
+    python benchmarks/seed_spread.py sweep experiments/lafan_long_tasks.py --seeds 3 --jobs 2 \
+        --only base model.extrapolate=0.0
+    python benchmarks/seed_spread.py points experiments/lafan_long_tasks.py --main base \
+        --compare off=model.extrapolate=0.0
 
 The base point is the preset as it is now (`model.extrapolate=0.8`) at 3,000 steps; the others
 turn the extrapolation off, as the preset was when they were measured. The bi-GRU point shares
