@@ -20,8 +20,24 @@ row, not with the 9,000-step preset. For the preset's own recipe, both models tr
 `python benchmarks/seed_spread.py tasks --config lafan_long --compare bigru --seeds 3`.
 
 The sweep's own table scores denoise / fill on SPLIT (validation, where a lever is chosen);
-`evaluate --splits val --compare` gives the rest. The table below was measured on the test split
-(`--splits test`); rerun on validation before choosing from it. Measured on one
+`evaluate --splits val --compare` (or `seed_spread.py points` over seeds) gives the rest.
+
+The preset's lever, re-made on validation over 3 seeds (base against `model.extrapolate=0.0`,
+3,000 steps; ~10 min a run on one core of a 2-core AMD EPYC; MPJPE mm, mean (min-max); win: the
+margin beyond the larger spread):
+
+| row | model.extrapolate=0.8 | 0.0 | verdict |
+|---|---|---|---|
+| future clean h = 5 / 10 / 15 / 30 | 61.1 (59.5-63.2) / 101.3 / 132.2 / 186.1 | 66.7 (65.4-67.5) / 107.0 / 137.2 / 200.8 | 0.8 ahead at every horizon |
+| future noisy h = 5 / 10 / 15 / 30 | 80.9 (80.2-82.3) / 113.0 / 138.1 / 188.0 | 73.1 (72.7-73.8) / 109.2 / 138.2 / 199.0 | h = 5: 0.0 by 7.8; 10, 15: within; 30: 0.8 by 11.0 |
+| in-betweening L2P 5 / 15 / 30 | 1.4 / 2.4 / 3.1 | 1.1 / 2.3 / 3.2 | within spread |
+| denoise / fill (missing) | 21.4 / 9.2 (29.8) | 21.4 / 9.1 (29.5) | within spread |
+
+Baselines on the same windows (tuned on validation): damped velocity 53.0 clean h = 5; no
+velocity 90.2 noisy h = 5. The preset keeps 0.8 (5 wins, 1 loss of 8 future rows).
+
+The older single-seed table below was measured on the test split (`--splits test`) and is kept
+for the levers not re-measured (tail and transition masking, 9,000 steps). Measured on one
 core of a 2-core Xeon (3,000 steps each, ~11 min; 1 seed; MPJPE mm of the h-th future frame
 after 15 observed ones, 108 test windows; in-betweening L2P / Interpolation's, 27 windows):
 
