@@ -13,7 +13,9 @@ MuPoTS-3D, L=4, AMASS): D=128 55.6 / 69.4 / 82.0, D=256 53.7 / 64.0 / 80.4, D=51
 Measured over 3 seeds (`benchmarks/seed_spread.py sweep ... --only D=128 D=256`, validation;
 denoise / fill / fill on missing frames, mean (min-max)): D=128 26.8 (26.5-27.0) / 9.4 (9.2-9.5)
 / 29.6 (29.1-30.0); D=256 26.5 (26.1-26.6) / 9.1 (8.9-9.2) / 28.6 (28.3-29.0), ahead beyond the
-spread on both fill metrics, at 1.9x the time per step. D=512 and D=1024 not run with seeds.
+spread on both fill metrics, at 1.9x the time per step; D=512 28.1 (28.0-28.2) / 9.4 (9.2-9.6) /
+29.7 (29.1-30.5), behind on denoise at 8x the time per step (not trained enough in 1,200
+steps). D=1024 not run with seeds.
 """
 # The split the sweep scores its points on: every choice made from a study is made on
 # validation; the test split is for the final report only (the numbers quoted above were
