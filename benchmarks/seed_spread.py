@@ -127,7 +127,7 @@ def task_rows(results: list[dict], compare=()) -> dict:
     """The README's lafan_long rows (paths into each seed's `run_tasks` result); `compare`: the
     label (or labels) of the models beside PoseBERT."""
     from posebert_jax.evaluation.spread import gather
-    models = ("posebert",) + ((compare,) if isinstance(compare, str) and compare else tuple(compare or ()))
+    models = ("posebert", *filter(None, [compare] if isinstance(compare, str) else compare))
     paths = {}
     for key in ("denoise", "fill"):
         paths[key] = {m: (key, m, "mpjpe") for m in TASK_METHODS + models[1:]}
@@ -195,6 +195,29 @@ def write_spread(out: Path, title: str, rows: dict, header: list[str], *, first=
 # ------------------------------------------------------------------------------------ commands
 
 
+def score_side_by_side(saved: Path, main_dir: Path, others: dict, *, split: str, tasks=None) -> dict:
+    """Every task (`tasks`, default all) of the run in `main_dir` with each run of `others`
+    ({label: dir}) beside it on `split`: the same windows and draws, baselines tuned once on
+    validation; the JSON-ready result is written to `saved` and returned."""
+    from posebert_jax.common.files import write_json
+    from posebert_jax.evaluation.evaluate import load_sequence_model
+    from posebert_jax.evaluation.reports import _json_default
+    from posebert_jax.evaluation.tasks import TASKS, merge_compared, run_tasks, tune_baselines
+    tasks = TASKS if tasks is None else tasks
+    model, _, opened = load_sequence_model(main_dir)
+    tuning = tune_baselines(opened, model, tasks=tasks)
+    res = run_tasks(model, opened, tasks=tasks, split=split, tuning=tuning, animation=False)
+    for label, d in others.items():
+        other, _, _ = load_sequence_model(d, store=opened.path)
+        merge_compared(res, run_tasks(other, opened, tasks=tasks, split=split, tuning=tuning,
+                                      animation=False, log=lambda s: None),
+                       label, source=str(d))
+    res.pop("_plot", None)
+    res = json.loads(json.dumps(res, default=_json_default))
+    write_json(saved, res)
+    return res
+
+
 def run_demo_seeds(a) -> str:
     from posebert_jax.demo import run_demo
     out = Path(a.out)
@@ -216,8 +239,6 @@ def run_demo_seeds(a) -> str:
 
 def run_task_seeds(a) -> str:
     from posebert_jax.data.sources.lafan import ensure_lafan
-    from posebert_jax.evaluation.evaluate import load_sequence_model
-    from posebert_jax.evaluation.tasks import merge_compared, run_tasks, tune_baselines
     from posebert_jax.training.train import train_and_evaluate
     out = Path(a.out)
     store = ensure_lafan(None) if a.config.startswith("lafan") else None
@@ -230,18 +251,8 @@ def run_task_seeds(a) -> str:
         if not saved.exists():
             for name, cfg in cfgs.items():
                 train_and_evaluate(cfg, d / name, store=store, progress=True)
-            model, _, opened = load_sequence_model(d / "posebert")
-            tuning = tune_baselines(opened, model)
-            res = run_tasks(model, opened, split=a.split, tuning=tuning, animation=False)
-            if a.compare:
-                other, _, _ = load_sequence_model(d / a.compare, store=opened.path)
-                merge_compared(res, run_tasks(other, opened, split=a.split, tuning=tuning,
-                                              animation=False, log=lambda s: None),
-                               a.compare, source=str(d / a.compare))
-            res.pop("_plot", None)
-            from posebert_jax.common.files import write_json
-            from posebert_jax.evaluation.reports import _json_default
-            write_json(saved, json.loads(json.dumps(res, default=_json_default)))
+            score_side_by_side(saved, d / "posebert",
+                               {a.compare: d / a.compare} if a.compare else {}, split=a.split)
         results.append(json.loads(saved.read_text()))
         lines = [recipe_line(cfgs["posebert"])] + (
             [f"{a.compare}: the same recipe, differing only in {sorted(recipe_difference(cfgs['posebert'], cfgs[a.compare]))}"]
@@ -291,10 +302,7 @@ def _study_point(study, key: str) -> dict:
 
 
 def run_point_tasks(a) -> str:
-    from posebert_jax.common.files import write_json
-    from posebert_jax.evaluation.evaluate import load_sequence_model
-    from posebert_jax.evaluation.reports import _json_default
-    from posebert_jax.evaluation.tasks import check_label, merge_compared, run_tasks, tune_baselines
+    from posebert_jax.evaluation.tasks import check_label
     from posebert_jax.sweeps.studies import load_study, point_name
     study = load_study(a.study)
     out = Path(a.out or Path("runs") / "sweeps" / study.name / "seeds")
@@ -311,21 +319,13 @@ def run_point_tasks(a) -> str:
         d = out / f"seed{k}"
         saved = d / f"tasks_{stem}.json"
         if not saved.exists():
-            dirs = {"posebert": d / point_name(main_point)} | {lab: d / point_name(p) for lab, p in compared.items()}
-            missing = [str(p) for p in dirs.values() if not (p / "best").exists()]
+            main_dir = d / point_name(main_point)
+            others = {lab: d / point_name(p) for lab, p in compared.items()}
+            missing = [str(p) for p in (main_dir, *others.values()) if not (p / "best").exists()]
             if missing:
                 raise SystemExit(f"not trained (run `seed_spread.py sweep {a.study} --only ...` first): "
                                  + ", ".join(missing))
-            model, _, opened = load_sequence_model(dirs["posebert"])
-            tuning = tune_baselines(opened, model, tasks=a.task)
-            res = run_tasks(model, opened, tasks=a.task, split=study.split, tuning=tuning, animation=False)
-            for lab in compared:
-                other, _, _ = load_sequence_model(dirs[lab], store=opened.path)
-                merge_compared(res, run_tasks(other, opened, tasks=a.task, split=study.split,
-                                              tuning=tuning, animation=False, log=lambda s: None),
-                               lab, source=str(dirs[lab]))
-            res.pop("_plot", None)
-            write_json(saved, json.loads(json.dumps(res, default=_json_default)))
+            score_side_by_side(saved, main_dir, others, split=study.split, tasks=a.task)
         results.append(json.loads(saved.read_text()))
     rows = {r: v for r, v in task_rows(results, tuple(compared)).items()
             if any(x is not None for vals in v.values() for x in vals)}
